@@ -1,0 +1,233 @@
+"""Every physical number of the laboratory, in one place.
+
+Values are SI (metres, radians, kilograms, newtons) unless the name ends in
+``_IN`` (inches) or ``_DEG`` (degrees). Each entry says where it comes from:
+
+* ``paper §N``  -- the number is printed in section N of the defining paper
+  (`shared/paper/vision-guided-strut-installation.txt`), see `shared/FACTS.md`.
+* ``choice``    -- the paper is silent; the value is ours, chosen to be
+  physically plausible for the 1996 ASAL hardware, and the reason is given.
+
+Nothing else in the package may type a physical number: import it from here.
+"""
+
+from __future__ import annotations
+
+import math
+
+#: One inch in metres (exact).
+INCH = 0.0254
+#: One degree in radians.
+DEG = math.pi / 180.0
+#: Standard gravity [m/s^2]; the laboratory is 1 g (``gravity_scale = 1``).
+G0 = 9.80665
+
+
+def inches(x_m: float) -> float:
+    """Convert metres to inches."""
+    return x_m / INCH
+
+
+# ---------------------------------------------------------------------------
+# Truss geometry (paper §1.2 and FACTS.md "Structure")
+# ---------------------------------------------------------------------------
+#: Strut length, node centre to node centre [m]. choice (FACTS.md): other Langley
+#: reports give 2 m struts for the 102-strut, 8 m truss.
+STRUT_LENGTH = 2.0
+#: Rings of the hexagonal top layer (19 nodes). choice (FACTS.md).
+TOP_RINGS = 2
+#: Truss depth between top and bottom layer: regular tetrahedra, L*sqrt(2/3).
+TRUSS_DEPTH = STRUT_LENGTH * math.sqrt(2.0 / 3.0)
+#: Number of struts and nodes of the planar truss (paper §1.2; FACTS.md).
+N_STRUTS = 102
+N_NODES = 31
+#: Truss diameter across the hexagon's corners [m] (paper §1.2: 8 m).
+TRUSS_SPAN = 8.0
+
+# ---------------------------------------------------------------------------
+# Node and receptacle hardware (paper §1.2, §3; positions along the strut are choices)
+# ---------------------------------------------------------------------------
+#: Node body radius [m]. choice: a compact machined node, small enough that the
+#: targets of neighbouring receptacles do not touch it.
+NODE_RADIUS = 0.040
+#: Distance from node centre to the centre of a receptacle's vee groove [m].
+#: choice: sets the end-effector length (``END_EFFECTOR_LENGTH``).
+RECEPTACLE_GROOVE_OFFSET = 0.110
+#: Distance from node centre to the receptacle's joint face (where the strut's
+#: locking nut engages) [m]. choice.
+RECEPTACLE_JOINT_OFFSET = 0.150
+#: Receptacle diameter at the base of the vee groove [in] (paper §3).
+RECEPTACLE_GROOVE_DIAMETER_IN = 0.75
+#: Receptacle outer diameter beside the groove [in]. choice: a 0.25 in deep vee.
+RECEPTACLE_OUTER_DIAMETER_IN = 1.25
+#: Vee-groove width at its top, along the receptacle axis [in] (paper §3: the
+#: groove gives a 0.5 in total, +/-0.25 in, Y capture zone).
+VEE_GROOVE_WIDTH_IN = 0.5
+
+# ---------------------------------------------------------------------------
+# End-effector (paper §3, figs. 9 and 12)
+# ---------------------------------------------------------------------------
+#: Receptacle-finger tip-to-tip clearance along tool Z [in] (paper §3).
+FINGER_TIP_CLEARANCE_IN = 1.75
+#: X length of the finger capture zone (jaw length, palm to tip) [in] (paper §3).
+FINGER_JAW_LENGTH_IN = 1.25
+#: Gain of the effective capture zone from the chamfered finger tips, per side,
+#: in X and in Z [in] (paper §3).
+FINGER_CHAMFER_IN = 0.3
+#: Finger blade thickness along Y where it enters the vee groove [in]. choice:
+#: thinner than the groove so that the vee guides it.
+FINGER_THICKNESS_IN = 0.2
+#: Finger travel when closing, per finger [in]: from the open clearance down to
+#: the groove diameter, (1.75 - 0.75) / 2 (derived from paper §3).
+FINGER_STROKE_IN = (FINGER_TIP_CLEARANCE_IN - RECEPTACLE_GROOVE_DIAMETER_IN) / 2.0
+
+#: Capture margins before contact, per side [in] (paper §3, derived above).
+CAPTURE_MARGIN_X_CONTACT_IN = (FINGER_JAW_LENGTH_IN - RECEPTACLE_GROOVE_DIAMETER_IN) / 2.0
+CAPTURE_MARGIN_Z_CONTACT_IN = (FINGER_TIP_CLEARANCE_IN - RECEPTACLE_GROOVE_DIAMETER_IN) / 2.0
+#: Total capture margins, per side [in] (paper §3: +/-0.55 X, +/-0.25 Y, +/-0.8 Z).
+CAPTURE_MARGIN_X_IN = CAPTURE_MARGIN_X_CONTACT_IN + FINGER_CHAMFER_IN
+CAPTURE_MARGIN_Y_IN = VEE_GROOVE_WIDTH_IN / 2.0
+CAPTURE_MARGIN_Z_IN = CAPTURE_MARGIN_Z_CONTACT_IN + FINGER_CHAMFER_IN
+
+#: Distance between the two finger pairs' capture centres [m]: the nominal
+#: receptacle separation of a 2 m strut (groove to groove).
+END_EFFECTOR_LENGTH = STRUT_LENGTH - 2.0 * RECEPTACLE_GROOVE_OFFSET
+#: Camera optical centre above the tool-frame centreline (+Z) [in]. Derived from
+#: paper §5.1 and §8: the approach path is 3.8 in below the insertion plane and the
+#: VAP puts the cameras 1.5 in from it, so 3.8 - 1.5 = 2.3 in.
+CAMERA_HEIGHT_IN = 3.8 - 1.5
+#: Camera optical centre behind the tool origin along X [in]. choice: equal to the
+#: target face's offset in front of the receptacle axis, so that the camera-to-
+#: target range equals the tool-to-goal distance the paper quotes (12 in to 5.75 in).
+CAMERA_SETBACK_IN = 0.5
+#: Camera position along Y, outboard of each finger pair [m]: straight in front of
+#: its target at the goal (derived from ``TARGET_CENTRE_OFFSET``).
+#: Lens focal lengths the cameras accept [mm] (paper §3); 12 mm is the default.
+LENS_FOCAL_MM = {"12mm": 12.0, "6mm": 6.0}
+DEFAULT_LENS = "12mm"
+#: CCD sensor size [mm] and resolution [px]. choice: a 2/3-inch CCD (8.8 x 6.6 mm)
+#: at 640 x 480, so that the 12 mm lens sees about 8.8 x 6.6 in (11 in diagonal) at
+#: 12 in, the paper's "approximately 10 in about the expected receptacle" (§8).
+CCD_WIDTH_MM = 8.8
+CCD_HEIGHT_MM = 6.6
+IMAGE_WIDTH_PX = 640
+IMAGE_HEIGHT_PX = 480
+#: Lights per camera housing (paper §1.2).
+LIGHTS_PER_HOUSING = 5
+#: Radius of the ring of lights around the lens [in]. choice.
+LIGHT_RING_RADIUS_IN = 0.6
+
+# ---------------------------------------------------------------------------
+# Vision target (paper §1.2, fig. 10, fig. 23; the pattern is our design)
+# ---------------------------------------------------------------------------
+#: Target plate (aluminium backing with black mask rolled over it) [in]: width along
+#: the receptacle axis, height along the insertion-plane normal. choice.
+TARGET_PLATE_WIDTH_IN = 2.0
+TARGET_PLATE_HEIGHT_IN = 2.0
+TARGET_PLATE_THICKNESS_IN = 0.10
+#: Target centre from the node centre along the receptacle axis [m]. choice: at
+#: the receptacle's base (paper §1.2), inboard of the vee groove.
+TARGET_CENTRE_OFFSET = 0.070
+#: Target face in front of the receptacle axis, toward the robot (-X) [in]. choice:
+#: clears the receptacle so it never hides a dot.
+TARGET_FACE_SETBACK_IN = 0.5
+#: Retro-reflective dot diameter [in]. choice: 18 px across at 12 in with the
+#: 12 mm lens, 38 px at 5.75 in.
+TARGET_DOT_DIAMETER_IN = 0.25
+#: Dot centres in target coordinates (u along the receptacle axis pointing from the
+#: node into the strut, v = w x u with w the outward face normal) [in]. choice:
+#: four corner dots of a 1.4 x 1.0 in rectangle and one "key" dot inside, near
+#: the corner (+u, +v). The pattern has no rotational or mirror symmetry, so each
+#: dot is identified, and a receptacle pointing the other way (the same part
+#: turned 180 deg about its normal, as on the opposite side of a node) shows the
+#: key dot in the opposite corner and is told apart.
+TARGET_DOTS_IN = (
+    (-0.70, -0.50),
+    (0.70, -0.50),
+    (0.70, 0.50),
+    (-0.70, 0.50),
+    (0.30, 0.22),
+)
+
+# ---------------------------------------------------------------------------
+# Procedure geometry (paper §2, §5, §8)
+# ---------------------------------------------------------------------------
+#: Tool distance from the goal along -X at the vision approach point [in] (§2, §8).
+VAP_RANGE_IN = 12.0
+#: Approach path offset below the insertion plane (tool -Z) [in] (§5.1).
+APPROACH_DEPTH_IN = 3.8
+#: Tool distance from the goal at pose E [in] (§5.1).
+POSE_E_RANGE_IN = 5.75
+#: Joint mating tolerance [deg] (§4).
+JOINT_MATING_TOLERANCE_DEG = 2.0
+#: Target search (§7): roll steps, roll limit, yaw steps, yaw limit [deg].
+SEARCH_ROLL_STEP_DEG = 1.0
+SEARCH_ROLL_LIMIT_DEG = 3.0
+SEARCH_YAW_STEP_DEG = 1.0
+SEARCH_YAW_LIMIT_DEG = 3.0
+#: Tolerance on |receptacle separation - end-effector length| for a two-receptacle
+#: install to be "direct" (simultaneous capture) [in]. choice: centring the
+#: end-effector between the receptacles then leaves each end at most 0.125 in off,
+#: half the +/-0.25 in Y capture margin, the other half kept for pose error.
+DIRECT_SEPARATION_TOLERANCE_IN = 0.25
+
+# ---------------------------------------------------------------------------
+# Structural properties for the gravity-deflection model (all choices)
+# ---------------------------------------------------------------------------
+#: Strut tube: graphite-epoxy, as in the Langley ASAL struts. choice: outer
+#: diameter 1.0 in, wall 0.05 in, axial modulus 100 GPa, shear modulus 5 GPa.
+STRUT_OUTER_DIAMETER = 1.0 * INCH
+STRUT_WALL = 0.05 * INCH
+STRUT_YOUNGS_MODULUS = 100.0e9
+STRUT_SHEAR_MODULUS = 5.0e9
+#: Strut mass including its two joint halves and locking nuts [kg]. choice.
+STRUT_MASS = 1.4
+#: Node mass without receptacles [kg]. choice.
+NODE_MASS = 0.8
+#: Mass of one receptacle with its target [kg]; every node carries all of its
+#: receptacles from the start (they are part of the node). choice.
+RECEPTACLE_MASS = 0.12
+
+
+def strut_section() -> dict[str, float]:
+    """Section properties of the strut tube.
+
+    Returns:
+        Dictionary with area ``A`` [m^2], second moment ``I`` [m^4] (same about
+        both axes), polar moment ``J`` [m^4], and moduli ``E``, ``G`` [Pa].
+    """
+    ro = STRUT_OUTER_DIAMETER / 2.0
+    ri = ro - STRUT_WALL
+    area = math.pi * (ro**2 - ri**2)
+    second = math.pi / 4.0 * (ro**4 - ri**4)
+    return {
+        "A": area,
+        "I": second,
+        "J": 2.0 * second,
+        "E": STRUT_YOUNGS_MODULUS,
+        "G": STRUT_SHEAR_MODULUS,
+    }
+
+
+def focal_px(lens: str = DEFAULT_LENS) -> float:
+    """Focal length of a lens in pixels of the chosen CCD.
+
+    Args:
+        lens: Lens key, ``"12mm"`` or ``"6mm"``.
+
+    Returns:
+        Focal length in pixels (square pixels: 8.8 mm / 640 = 6.6 mm / 480).
+
+    Raises:
+        ValueError: For an unknown lens.
+    """
+    if lens not in LENS_FOCAL_MM:
+        raise ValueError(f"unknown lens {lens!r}; allowed: {sorted(LENS_FOCAL_MM)}")
+    return LENS_FOCAL_MM[lens] * IMAGE_WIDTH_PX / CCD_WIDTH_MM
+
+
+def fovy_deg(lens: str = DEFAULT_LENS) -> float:
+    """Vertical field of view of a lens on the chosen CCD (MuJoCo's ``fovy``)."""
+    if lens not in LENS_FOCAL_MM:
+        raise ValueError(f"unknown lens {lens!r}; allowed: {sorted(LENS_FOCAL_MM)}")
+    return 2.0 * math.degrees(math.atan(CCD_HEIGHT_MM / 2.0 / LENS_FOCAL_MM[lens]))
