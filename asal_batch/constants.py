@@ -99,9 +99,7 @@ CAMERA_HEIGHT_IN = 3.8 - 1.5
 #: Camera optical centre behind the tool origin along X [in]. choice: equal to the
 #: target face's offset in front of the receptacle axis, so that the camera-to-
 #: target range equals the tool-to-goal distance the paper quotes (12 in to 5.75 in).
-CAMERA_SETBACK_IN = 0.5
-#: Camera position along Y, outboard of each finger pair [m]: straight in front of
-#: its target at the goal (derived from ``TARGET_CENTRE_OFFSET``).
+CAMERA_SETBACK_IN = 0.75
 #: Lens focal lengths the cameras accept [mm] (paper §3); 12 mm is the default.
 LENS_FOCAL_MM = {"12mm": 12.0, "6mm": 6.0}
 DEFAULT_LENS = "12mm"
@@ -129,8 +127,8 @@ TARGET_PLATE_THICKNESS_IN = 0.10
 #: the receptacle's base (paper §1.2), inboard of the vee groove.
 TARGET_CENTRE_OFFSET = 0.070
 #: Target face in front of the receptacle axis, toward the robot (-X) [in]. choice:
-#: clears the receptacle so it never hides a dot.
-TARGET_FACE_SETBACK_IN = 0.5
+#: in front of the receptacle's 1.25 in body (radius 0.625 in), so it never hides a dot.
+TARGET_FACE_SETBACK_IN = 0.75
 #: Retro-reflective dot diameter [in]. choice: 18 px across at 12 in with the
 #: 12 mm lens, 38 px at 5.75 in.
 TARGET_DOT_DIAMETER_IN = 0.25
@@ -165,6 +163,16 @@ SEARCH_ROLL_STEP_DEG = 1.0
 SEARCH_ROLL_LIMIT_DEG = 3.0
 SEARCH_YAW_STEP_DEG = 1.0
 SEARCH_YAW_LIMIT_DEG = 3.0
+#: Elevation of the approach direction out of the horizontal, toward the insertion
+#: plane's normal side, per strut layer [deg]. choice: the paper fixes no rule. With
+#: a horizontal approach the node's other receptacles (all mounted from the start)
+#: lie between the camera and a face strut's target and hide its dots; tilting the
+#: insertion plane about the strut clears the line of sight (checked on rendered
+#: VAP images of all 102 installs, tests/test_render.py).
+APPROACH_ELEVATION_DEG = {"top": 30.0, "bottom": -45.0, "core": 0.0}
+#: Camera position along Y, outboard of each finger pair [m]: straight in front of
+#: its target at the goal.
+CAMERA_Y = END_EFFECTOR_LENGTH / 2.0 + (RECEPTACLE_GROOVE_OFFSET - TARGET_CENTRE_OFFSET)
 #: Tolerance on |receptacle separation - end-effector length| for a two-receptacle
 #: install to be "direct" (simultaneous capture) [in]. choice: centring the
 #: end-effector between the receptacles then leaves each end at most 0.125 in off,

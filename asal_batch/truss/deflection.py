@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import scipy.linalg
 
 from asal_batch import constants as C
 
@@ -113,7 +114,7 @@ class FrameModel:
         self.free = np.array([d for d in range(self.n_dof) if d not in fixed_dofs], dtype=int)
         kff = K[np.ix_(self.free, self.free)]
         try:
-            self._chol = np.linalg.cholesky(kff)
+            self._chol = scipy.linalg.cho_factor(kff)
         except np.linalg.LinAlgError:
             raise ValueError("the frame is a mechanism: some node is neither clamped nor held by "
                              "enough struts") from None
@@ -131,8 +132,7 @@ class FrameModel:
         shape = f.shape
         f = f.reshape(self.n_dof, -1)
         u = np.zeros_like(f)
-        y = np.linalg.solve(self._chol, f[self.free])
-        u[self.free] = np.linalg.solve(self._chol.T, y)
+        u[self.free] = scipy.linalg.cho_solve(self._chol, f[self.free])
         return u.reshape(shape)
 
     def gravity_loads(self, node_mass: np.ndarray, strut_mass_per_length: float,
@@ -183,6 +183,9 @@ class StepDeflection:
         target_gravity: Target-centre displacement in 1 g, (n_rec, 3) [m].
         influence: d(groove-centre position)/d(strut length error), (n_rec, 3, 102).
         compliance: Translational compliance of each groove centre, (n_rec, 3, 3) [m/N].
+        nodes_gravity: Displacement and small rotation of every truss node in 1 g,
+            (n_nodes, 6); zero for nodes not yet present.
+        present: Ids of the nodes present at this step.
     """
 
     install: int
@@ -191,6 +194,8 @@ class StepDeflection:
     target_gravity: np.ndarray
     influence: np.ndarray
     compliance: np.ndarray
+    nodes_gravity: np.ndarray
+    present: tuple[int, ...]
 
 
 def node_masses(truss, nodes: list[int]) -> np.ndarray:
@@ -258,4 +263,7 @@ def step_deflection(truss, install: int, installed: list[int], present_nodes: li
             loads[6 * k + 3:6 * k + 6, d] = np.cross(off, fvec)
         u_c = frame.solve(loads).reshape(len(present_nodes), 6, 3)
         comp[r] = np.stack([point_displacement(u_c[..., d], k, off) for d in range(3)], axis=1)
-    return StepDeflection(install, tuple(rec.node for rec in receptacles), grav, tgrav, infl, comp)
+    nodes = np.zeros((truss.n_nodes, 6))
+    nodes[present_nodes] = u_g
+    return StepDeflection(install, tuple(rec.node for rec in receptacles), grav, tgrav, infl, comp,
+                          nodes, tuple(present_nodes))

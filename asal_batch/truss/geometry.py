@@ -12,14 +12,20 @@ turntable axis at the height of the bottom layer, +z up (against gravity).
 Insertion frames (a documented convention, the paper gives no rule): for every
 strut, tool axes at the goal are
 
-* Y along the strut, "left" to "right" as the robot sees it;
+* Y along the strut. With X forward and Z up, a right-handed frame puts +Y at
+  the robot's *left* (as seen from behind the robot, fig. 17): the "left"
+  receptacle is the one at +Y, the "right" at -Y. This is the reading under which
+  the paper's §4 formulas hold (yaw > 0 when x_left < x_right, roll > 0 when
+  z_left > z_right, both right-hand rotations about Z and X);
 * Z normal to the insertion plane, pointing from the approach side to the plane:
   up for top-layer and core struts (the approach runs below them, inside the
   truss), down for bottom-layer struts (the approach runs above them, inside);
-* X = Y x Z, the approach direction; it is always horizontal and points toward
-  the turntable axis (the robot works from outside, the rotary base presents the
-  unfinished rim). Radial struts, for which "inward" is undecided, approach
-  counter-clockwise about the turntable axis.
+* X = Y x Z, the approach direction: first the horizontal direction normal to the
+  strut that points toward the turntable axis (the robot works from outside, the
+  rotary base presents the unfinished rim; radial struts, for which "inward" is
+  undecided, approach counter-clockwise about the axis), then X and Z are turned
+  about the strut by ``constants.APPROACH_ELEVATION_DEG`` of its layer, so that
+  the node's other receptacles stay out of the cameras' view of the targets.
 
 The target normals are -X, so the insertion plane (spanned by Y and X) contains
 the strut centreline and both target normals, as the paper's §2 defines it.
@@ -76,6 +82,34 @@ class Receptacle:
         """World positions of the target's dot centres, shape (n_dots, 3) [m]."""
         uv = np.asarray(C.TARGET_DOTS_IN) * C.INCH
         return self.target_centre + uv[:, :1] * self.target_u + uv[:, 1:] * self.target_v
+
+
+def pitch_matrix(pitch: float) -> np.ndarray:
+    """Rotation about the tool Y axis; positive pitch raises the camera axis (+X toward +Z)."""
+    c, s = math.cos(pitch), math.sin(pitch)
+    # A rotation by -pitch about +Y maps X to (cos, 0, +sin).
+    return np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])
+
+
+def aim_pitch(range_in: float, depth_in: float = C.APPROACH_DEPTH_IN) -> float:
+    """Pitch [rad] that points the cameras at the targets' nominal centres.
+
+    The targets are ``depth_in`` above the tool centreline and their faces
+    ``range_in`` ahead of the cameras; the cameras sit ``CAMERA_HEIGHT_IN`` above
+    the centreline and ``CAMERA_SETBACK_IN`` behind the tool origin, and pitching
+    about the tool origin moves them, hence the fixed-point iteration.
+    """
+    cam = np.array([-C.CAMERA_SETBACK_IN, C.CAMERA_HEIGHT_IN])  # (x, z) in the tool frame [in]
+    tgt = np.array([range_in - C.TARGET_FACE_SETBACK_IN, depth_in])
+    pitch = 0.0
+    for _ in range(20):
+        c, s = math.cos(pitch), math.sin(pitch)
+        cx, cz = c * cam[0] - s * cam[1], s * cam[0] + c * cam[1]
+        new = math.atan2(tgt[1] - cz, tgt[0] - cx)
+        if abs(new - pitch) < 1e-12:
+            break
+        pitch = new
+    return pitch
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -213,7 +247,7 @@ class Truss:
         Returns:
             ``(origin, R, left_node, right_node)``: origin midway between the two
             groove centres [m]; ``R`` a 3x3 rotation whose columns are the tool
-            X, Y, Z axes in the base frame; the node ids at -Y (left) and +Y (right).
+            X, Y, Z axes in the base frame; the node ids at +Y (left) and -Y (right).
         """
         s = self.struts[strut]
         pa, pb = self.node_pos[s.node_a], self.node_pos[s.node_b]
@@ -233,8 +267,14 @@ class Truss:
         if side < 0:
             y_axis = -y_axis
             x_axis = np.cross(y_axis, z_axis)
+        # Tilt the approach about the strut axis toward the plane normal (see
+        # constants.APPROACH_ELEVATION_DEG): keeps neighbouring receptacles of the
+        # node out of the cameras' line of sight to the targets.
+        elev = math.radians(C.APPROACH_ELEVATION_DEG[s.layer])
+        x_axis, z_axis = (math.cos(elev) * x_axis + math.sin(elev) * z_axis,
+                          -math.sin(elev) * x_axis + math.cos(elev) * z_axis)
         rot = np.stack([x_axis, y_axis, z_axis], axis=1)
-        left, right = (s.node_a, s.node_b) if np.dot(pb - pa, y_axis) > 0 else (s.node_b, s.node_a)
+        left, right = (s.node_b, s.node_a) if np.dot(pb - pa, y_axis) > 0 else (s.node_a, s.node_b)
         origin = mid.copy()
         for arr in (origin, rot):
             arr.setflags(write=False)
@@ -264,13 +304,17 @@ class Truss:
             target_normal=w,
         )
 
-    def tool_pose(self, strut: int, range_in: float, depth_in: float = C.APPROACH_DEPTH_IN) -> np.ndarray:
+    def tool_pose(self, strut: int, range_in: float, depth_in: float = C.APPROACH_DEPTH_IN,
+                  aim: bool = False) -> np.ndarray:
         """Tool pose (4x4) a given distance in front of and below a strut's goal.
 
         Args:
             strut: Strut id.
             range_in: Distance back from the goal along -X [in].
             depth_in: Distance below the insertion plane along -Z [in].
+            aim: Pitch the end-effector about its Y axis so that the cameras look at
+                the targets' expected centres (paper §5.1: the robot pitches the
+                end-effector to keep the targets in view).
 
         Returns:
             Homogeneous transform of the tool frame in the base frame.
@@ -279,15 +323,26 @@ class Truss:
         pose = np.eye(4)
         pose[:3, :3] = rot
         pose[:3, 3] = origin - range_in * C.INCH * rot[:, 0] - depth_in * C.INCH * rot[:, 2]
+        if aim:
+            pose[:3, :3] = rot @ pitch_matrix(aim_pitch(range_in, depth_in))
         return pose
 
+    def local_pose(self, strut: int, pose: np.ndarray) -> np.ndarray:
+        """A base-frame pose (4x4) expressed in the strut's install (goal) frame."""
+        origin, rot, _, _ = self.insertion_frame(strut)
+        out = np.eye(4)
+        out[:3, :3] = rot.T @ pose[:3, :3]
+        out[:3, 3] = rot.T @ (pose[:3, 3] - origin)
+        return out
+
     def vap_pose(self, strut: int) -> np.ndarray:
-        """Nominal vision approach point (pose A) of a strut: 12 in out, 3.8 in below."""
-        return self.tool_pose(strut, C.VAP_RANGE_IN)
+        """Nominal vision approach point (pose A): 12 in out, 3.8 in below, aimed."""
+        return self.tool_pose(strut, C.VAP_RANGE_IN, aim=True)
 
     def pose_e(self, strut: int) -> np.ndarray:
-        """Nominal pose E of a strut (before the accumulated pitch): 5.75 in out."""
-        return self.tool_pose(strut, C.POSE_E_RANGE_IN)
+        """Nominal pose E: 5.75 in out, 3.8 in below, with the pitch that keeps the
+        targets in view (the accumulated pitch the grasp sequence removes)."""
+        return self.tool_pose(strut, C.POSE_E_RANGE_IN, aim=True)
 
     def goal_pose(self, strut: int) -> np.ndarray:
         """Goal tool frame of a strut (4x4): fingers on both grooves, in the plane."""

@@ -58,7 +58,7 @@ class Install:
         strut: Strut id.
         name: Strut name (``"B0-T0"``).
         layer: ``"top"``, ``"bottom"`` or ``"core"``.
-        left_node, right_node: Node ids at tool -Y and +Y.
+        left_node, right_node: Node ids at tool +Y (left) and -Y (right).
         receptacle_nodes: Nodes whose receptacles are captured: ``(left, right)``
             for two-receptacle installs, ``(node,)`` for single ones.
         new_node: The node pre-attached at the strut's free end (single installs).
@@ -195,8 +195,9 @@ def read_script(path: str | Path | None = None) -> tuple[list[str], str]:
     for k, row in enumerate(reader, start=1):
         row = {(key or "").strip(): (v or "").strip() for key, v in row.items()}
         if row.get("install") != str(k):
-            raise ScriptError(f"{source}: row {k} has install number {row.get('install')!r}; "
-                              f"install numbers must run 1, 2, 3, ... in order")
+            raise ScriptError(f"{source}: row {k} ({row.get('strut') or 'no strut'}) has install number "
+                              f"{row.get('install')!r}, expected {k}; install numbers must run "
+                              f"1, 2, 3, ... in order")
         if not row.get("strut"):
             raise ScriptError(f"{source}: install {k} names no strut")
         refs.append(row["strut"])

@@ -1,0 +1,231 @@
+"""The ``asal-batch`` command line.
+
+Subcommands live in :data:`SUBCOMMANDS`, a name -> :class:`Subcommand` table; adding
+one (``run``, ``validate``, ``report``, ``replay``) is one entry there with a
+function that adds its arguments and one that runs it and returns an exit code.
+
+Errors caused by the user's input (a broken script, a bad value, a missing file)
+end the command with one line ``asal-batch: error: ...`` on stderr and exit code 2,
+the same convention argparse uses for bad arguments, so a shell script or a batch
+driver can tell "you asked for something impossible" from a crash.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import importlib
+import inspect
+import os
+import sys
+from typing import Callable, Sequence
+
+from asal_batch import constants as C
+
+PROG = "asal-batch"
+#: Exit code for errors in the user's input (argparse's own convention).
+EXIT_USAGE = 2
+#: Exit code when the command cannot finish: an optional component is unavailable
+#: or the output pipe was closed.
+EXIT_FAILURE = 1
+
+#: Columns of the printed assembly table, in the order the paper's reader needs
+#: them; the CSV written by ``--csv`` keeps every column of ``AssemblyPlan.table()``.
+TRUSS_COLUMNS = (
+    "install", "strut", "nodes", "new_node", "scenario", "movable",
+    "separation_minus_ee_in", "movable_sag_in",
+)
+
+# Exceptions that mean "bad input", reported in one line rather than a traceback.
+# ScriptError is a ValueError; OSError covers FileNotFoundError and unwritable outputs.
+_USER_ERRORS = (ValueError, KeyError, OSError)
+
+
+@dataclasses.dataclass(frozen=True)
+class Subcommand:
+    """One subcommand: its help line, its argument builder and its runner."""
+
+    help: str
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+
+
+# -- truss ---------------------------------------------------------------------------------
+
+def _add_truss_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--script", metavar="FILE.csv", default=None,
+                   help="assembly script (install,strut[,note]); default: the packaged script")
+    p.add_argument("--gravity-scale", metavar="G", type=float, default=1.0,
+                   help="gravity in units of 1 g: 1 = the laboratory, 0 = orbit (default 1)")
+    p.add_argument("--csv", metavar="OUT.csv", default=None,
+                   help="also write the assembly table as CSV")
+    p.add_argument("--render", metavar="INSTALL", type=int, default=None,
+                   help="render the camera views at the vision approach point of this install")
+    p.add_argument("--out", metavar="FILE.png", default=None, help="image file for --render")
+    p.add_argument("--lens", choices=sorted(C.LENS_FOCAL_MM), default=C.DEFAULT_LENS,
+                   help=f"camera lens for --render (default {C.DEFAULT_LENS})")
+
+
+def scenario_summary(plan) -> str:
+    """One line counting the installs of each scenario.
+
+    Args:
+        plan: An :class:`~asal_batch.truss.script.AssemblyPlan`.
+
+    Returns:
+        For example ``"102 installs: 28 single, 18 direct, 31 greater, 25 less"``.
+    """
+    from asal_batch.truss.script import Scenario
+
+    counts = collections.Counter(ins.scenario for ins in plan.installs)
+    parts = ", ".join(f"{counts.get(s, 0)} {s.value}" for s in Scenario)
+    return f"{len(plan)} installs: {parts}"
+
+
+#: Modules searched, in order, for ``render_vap_view(plan, install_number, out_path,
+#: lens="12mm") -> dict``: it was planned for ``scene`` and lives in ``render``.
+RENDER_MODULES = ("asal_batch.render", "asal_batch.scene")
+
+
+def find_renderer() -> Callable[..., dict]:
+    """The VAP-view renderer, imported on first use.
+
+    Imported lazily because rendering pulls in MuJoCo, the scene builder and an
+    OpenGL backend, none of which the table needs.
+
+    Returns:
+        The ``render_vap_view`` function of the first module in
+        :data:`RENDER_MODULES` that defines it.
+
+    Raises:
+        ImportError: When no module provides it; the message says why for each.
+    """
+    reasons = []
+    for name in RENDER_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ImportError as exc:
+            reasons.append(f"{name}: {exc}")
+            continue
+        fn = getattr(module, "render_vap_view", None)
+        if callable(fn):
+            return fn
+        reasons.append(f"{name} defines no render_vap_view")
+    raise ImportError("; ".join(reasons))
+
+
+def _run_truss(args: argparse.Namespace) -> int:
+    # Looked up at call time (not imported at the top) so that ``--help`` and the
+    # argument errors answer without loading the deflection model.
+    from asal_batch.truss.script import load_plan
+
+    # Check the cheap argument combinations before the (second-long) plan resolve.
+    if args.render is not None and not args.out:
+        raise ValueError("--render needs --out FILE.png")
+    if args.out and args.render is None:
+        raise ValueError("--out is only used with --render INSTALL")
+    plan = load_plan(args.script, gravity_scale=args.gravity_scale)
+
+    if args.render is not None:
+        if not 1 <= args.render <= len(plan):
+            raise ValueError(f"--render {args.render}: installs are 1..{len(plan)}")
+        try:
+            render_vap_view = find_renderer()
+        except ImportError as exc:
+            print(f"{PROG}: error: rendering is not available ({exc})", file=sys.stderr)
+            return EXIT_FAILURE
+        kwargs = {"lens": args.lens}
+        # The scene must sag as the plan that decided the scenarios did; pass the
+        # scale to a renderer that takes one (the agreed minimal signature does not).
+        if "gravity_scale" in inspect.signature(render_vap_view).parameters:
+            kwargs["gravity_scale"] = args.gravity_scale
+        render_vap_view(plan, args.render, args.out, **kwargs)
+        print(args.out)
+        return 0
+
+    table = plan.table()
+    # Rounded float noise (e.g. -2e-16 m on the base struts) would print as "-0.000";
+    # adding 0.0 turns negative zeros into zeros and leaves every other value alone.
+    for col in ("separation_minus_ee_in", "movable_sag_in"):
+        table[col] = table[col] + 0.0
+    print(f"assembly script: {plan.source}; gravity scale {args.gravity_scale:g} g")
+    print("separation_minus_ee_in: receptacle separation in the insertion plane minus the "
+          "end-effector length [in]; movable_sag_in: sag of the movable receptacle [in]")
+    print(table.loc[:, list(TRUSS_COLUMNS)].to_string(index=False))
+    print(scenario_summary(plan))
+    if args.csv:
+        table.to_csv(args.csv, index=False)
+        print(f"wrote {args.csv}")
+    return 0
+
+
+#: The subcommands, in the order ``--help`` lists them. Later ones (``run``,
+#: ``validate``, ``report``, ``replay``) are added here.
+SUBCOMMANDS: dict[str, Subcommand] = {
+    "truss": Subcommand(
+        help="print the assembly script with the scenario of each install, or render a VAP view",
+        add_arguments=_add_truss_arguments,
+        run=_run_truss,
+    ),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser with one sub-parser per entry of :data:`SUBCOMMANDS`."""
+    parser = argparse.ArgumentParser(
+        prog=PROG,
+        description="Batched simulation of NASA Langley's ASAL vision-guided strut installation.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, cmd in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=cmd.help, description=cmd.help)
+        cmd.add_arguments(p)
+        p.set_defaults(_run=cmd.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line.
+
+    Args:
+        argv: Arguments without the program name; ``None`` reads ``sys.argv[1:]``.
+
+    Returns:
+        The exit code: 0 on success, 2 for bad arguments or bad input (with one
+        ``asal-batch: error: ...`` line on stderr), 1 when an optional component
+        is unavailable or the reader of stdout went away.
+    """
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:
+        # argparse exits on --help (0) and on bad arguments (2); return the code so
+        # that main() can be called from Python and tests.
+        return int(exc.code) if isinstance(exc.code, int) else EXIT_USAGE
+    try:
+        return args._run(args)
+    except BrokenPipeError:
+        # The reader went away (``asal-batch truss | head``): not an error in the input.
+        # Point stdout at devnull so that the interpreter's final flush stays quiet.
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError, AttributeError):
+            pass  # stdout is not a file descriptor (captured in a test): nothing to flush
+        return EXIT_FAILURE
+    except _USER_ERRORS as exc:
+        # One line whatever the message holds, so that it greps and logs as one record.
+        print(f"{PROG}: error: {' '.join(_message(exc).split())}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+def _message(exc: BaseException) -> str:
+    # KeyError's str() is the repr of its argument (quoted); show the text itself.
+    if isinstance(exc, KeyError) and exc.args:
+        return str(exc.args[0])
+    if isinstance(exc, OSError) and exc.filename is not None:
+        return f"{exc.strerror or exc}: {exc.filename}"
+    return str(exc) or type(exc).__name__
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,131 @@
+"""Offscreen rendering of the end-effector cameras (single-environment MuJoCo path).
+
+Headless machines render through EGL (Mesa llvmpipe on a CPU-only machine): the
+module sets ``MUJOCO_GL=egl`` unless the user chose a backend already.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+
+from asal_batch import constants as C  # noqa: E402
+
+CAMERAS = ("cam_l", "cam_r")
+
+
+def render_cameras(model, data, width: int = C.IMAGE_WIDTH_PX, height: int = C.IMAGE_HEIGHT_PX,
+                   cameras=CAMERAS) -> dict[str, np.ndarray]:
+    """Render RGB images (H, W, 3 uint8) of the named cameras at the current state."""
+    import mujoco
+
+    out = {}
+    with mujoco.Renderer(model, height, width) as renderer:
+        opt = mujoco.MjvOption()
+        # Sites, collision proxies and the like (group 3) are not part of the picture.
+        opt.geomgroup[3] = 0
+        opt.sitegroup[:] = 0
+        for cam in cameras:
+            renderer.update_scene(data, camera=cam, scene_option=opt)
+            out[cam] = renderer.render().copy()
+    return out
+
+
+def camera_pose(model, data, camera: str) -> tuple[np.ndarray, np.ndarray]:
+    """Camera position and OpenCV-convention axes (columns: right, down, forward)."""
+    import mujoco
+
+    cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+    pos = data.cam_xpos[cid].copy()
+    mat = data.cam_xmat[cid].reshape(3, 3)
+    # MuJoCo camera: x right, y up, looks along -z. OpenCV: x right, y down, z forward.
+    rot = np.stack([mat[:, 0], -mat[:, 1], -mat[:, 2]], axis=1)
+    return pos, rot
+
+
+def project(points: np.ndarray, cam_pos: np.ndarray, cam_rot: np.ndarray, fovy_deg: float,
+            width: int = C.IMAGE_WIDTH_PX, height: int = C.IMAGE_HEIGHT_PX) -> np.ndarray:
+    """Pinhole projection of world points into a MuJoCo camera image [px].
+
+    MuJoCo's ``fovy`` is vertical and its principal point is ((W-1)/2, (H-1)/2).
+    """
+    p = (np.asarray(points) - cam_pos) @ cam_rot
+    f = (height / 2.0) / np.tan(np.radians(fovy_deg) / 2.0)
+    u = f * p[..., 0] / p[..., 2] + (width - 1) / 2.0
+    v = f * p[..., 1] / p[..., 2] + (height - 1) / 2.0
+    return np.stack([u, v], axis=-1)
+
+
+def bright_blobs(image: np.ndarray, threshold: int = 128, min_area: int = 4) -> np.ndarray:
+    """Centroids (n, 2) [px] of bright blobs in an RGB image (intensity weighted)."""
+    import cv2
+
+    gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    _, mask = cv2.threshold(gray, threshold, 255, cv2.THRESH_BINARY)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    cents = []
+    w = gray.astype(float)
+    for k in range(1, n):
+        if stats[k, cv2.CC_STAT_AREA] < min_area:
+            continue
+        ys, xs = np.nonzero(labels == k)
+        wk = w[ys, xs]
+        cents.append([np.sum(xs * wk) / wk.sum(), np.sum(ys * wk) / wk.sum()])
+    return np.array(cents).reshape(-1, 2)
+
+
+def render_vap_view(plan, install_number: int, out_path: str | None = None, lens: str = C.DEFAULT_LENS,
+                    gravity_scale: float = 1.0, light_intensity: float = 1.0) -> dict:
+    """Render both end-effector cameras from the nominal VAP of an install.
+
+    Args:
+        plan: The resolved :class:`~asal_batch.truss.script.AssemblyPlan`.
+        install_number: Install number (1-based).
+        out_path: PNG to write, left camera beside right camera; None writes nothing.
+        lens: ``"12mm"`` or ``"6mm"``.
+        gravity_scale: Deflection scale of the scene.
+        light_intensity: Housing light intensity (1.0 suits 12 in).
+
+    Returns:
+        Dict with the images per camera, the projected dot positions of each
+        camera's own target (``expected``, (5, 2) px per camera, None for a camera
+        with no receptacle at its end) and the output path.
+    """
+    import mujoco
+
+    from asal_batch.scene import build_install_scene
+
+    scene = build_install_scene(plan, install_number, gravity_scale=gravity_scale, lens=lens,
+                                light_intensity=light_intensity)
+    model, data = scene.compile()
+    images = render_cameras(model, data)
+    truss = plan.truss
+    ins = scene.install
+    expected = {}
+    for side, cam in (("l", "cam_l"), ("r", "cam_r")):
+        node = scene.receptacle_sides.get(side)
+        if node is None:
+            expected[cam] = None
+            continue
+        # Where the compiled scene put the dots (deflected node, sagged movable arc).
+        gid = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM,
+                                 f"node_{truss.node_names[node]}_rec{ins.strut}_dot{j}")
+               for j in range(len(C.TARGET_DOTS_IN))]
+        dots_local = data.geom_xpos[gid].copy()
+        pos, rot = camera_pose(model, data, cam)
+        expected[cam] = project(dots_local, pos, rot, C.fovy_deg(lens))
+    if out_path is not None:
+        import cv2
+
+        both = np.concatenate([images["cam_l"], np.full((C.IMAGE_HEIGHT_PX, 8, 3), 255, np.uint8),
+                               images["cam_r"]], axis=1)
+        cv2.putText(both, f"install {install_number} {ins.name} ({ins.scenario.value}) left camera",
+                    (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 0), 1, cv2.LINE_AA)
+        cv2.putText(both, "right camera", (C.IMAGE_WIDTH_PX + 16, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                    (255, 255, 0), 1, cv2.LINE_AA)
+        if not cv2.imwrite(str(out_path), cv2.cvtColor(both, cv2.COLOR_RGB2BGR)):
+            raise OSError(f"could not write {out_path}")
+    return {"images": images, "expected": expected, "path": out_path, "scene": scene}
