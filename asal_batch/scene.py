@@ -538,3 +538,74 @@ def _movable_model(plan: AssemblyPlan, ins: Install, k: int, gs: float, local, n
     side = "l" if n == truss.insertion_frame(ins.strut)[2] else "r"
     return MovableInfo(node=n, pivot_node=pivot_node, pivot=pivot, axes=axes, stiffness=stiffness,
                        springref=springref, q_static=q_static, sag=sag, side=side)
+
+
+def measure_capture_zone(model, data, side: str = "l") -> dict[str, float]:
+    """Capture-zone dimensions of one finger pair, measured on a compiled scene [in].
+
+    Reads the finger jaw, chamfer and palm geoms and the captured receptacle's
+    groove from the model at its current state, in the end-effector (tool) frame,
+    so it checks the hardware as built, not the constants it was built from.
+
+    Args:
+        model: Compiled ``mujoco.MjModel`` of an install scene.
+        data: Its ``mujoco.MjData`` after ``mj_forward`` (fingers open).
+        side: ``"l"`` or ``"r"`` finger pair.
+
+    Returns:
+        Dict with ``tip_clearance``, ``jaw_length``, ``palm_gap`` (palm face to
+        jaw back, 0 when flush), ``chamfer_x``, ``chamfer_z``, ``chamfer_gap``
+        (chamfer start to the jaw's inner tip corner), ``groove_diameter``,
+        ``groove_width``, and the derived margins ``margin_x_contact``,
+        ``margin_x``, ``margin_y``, ``margin_z_contact``, ``margin_z``.
+    """
+    import mujoco
+
+    def gid(name):
+        i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
+        if i < 0:
+            raise KeyError(f"geom {name!r} not in the model")
+        return i
+
+    ee = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "ee")
+    r_ee = data.xmat[ee].reshape(3, 3)
+    p_ee = data.xpos[ee]
+
+    def in_ee(i):
+        return r_ee.T @ (data.geom_xpos[i] - p_ee), r_ee.T @ data.geom_xmat[i].reshape(3, 3)
+
+    up, up_rot = in_ee(gid(f"jaw_{side}_upper"))
+    lo, _ = in_ee(gid(f"jaw_{side}_lower"))
+    up_size = model.geom_size[gid(f"jaw_{side}_upper")]
+    lo_size = model.geom_size[gid(f"jaw_{side}_lower")]
+    palm, _ = in_ee(gid(f"palm_{side}"))
+    palm_size = model.geom_size[gid(f"palm_{side}")]
+    ch, ch_rot = in_ee(gid(f"chamfer_{side}_upper"))
+    ch_size = model.geom_size[gid(f"chamfer_{side}_upper")]
+    groove = [i for i in range(model.ngeom)
+              if (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, i) or "").endswith("_groove")
+              and model.geom_type[i] == mujoco.mjtGeom.mjGEOM_CYLINDER]
+    # The captured receptacle's groove: the one nearest this finger pair.
+    gpos = [np.linalg.norm(in_ee(i)[0] - up * np.array([1, 1, 0])) for i in groove]
+    g = groove[int(np.argmin(gpos))]
+    inch = C.INCH
+    along = ch_rot[:, 0] * 2 * ch_size[0]  # the chamfer plate's extent along its length
+    # Where the chamfer's inner face starts, against the jaw's inner tip corner.
+    start = ch - along / 2 - ch_rot[:, 2] * ch_size[2]
+    tip = np.array([up[0] + up_size[0], up[1], up[2] - up_size[2]])
+    out = {
+        "tip_clearance": ((up[2] - up_size[2]) - (lo[2] + lo_size[2])) / inch,
+        "jaw_length": 2 * up_size[0] / inch,
+        "palm_gap": ((up[0] - up_size[0]) - (palm[0] + palm_size[0])) / inch,
+        "chamfer_x": abs(along[0]) / inch,
+        "chamfer_z": abs(along[2]) / inch,
+        "chamfer_gap": float(np.linalg.norm(start - tip)) / inch,
+        "groove_diameter": 2 * model.geom_size[g][0] / inch,
+        "groove_width": 2 * model.geom_size[g][1] / inch,
+    }
+    out["margin_x_contact"] = (out["jaw_length"] - out["groove_diameter"]) / 2
+    out["margin_x"] = out["margin_x_contact"] + out["chamfer_x"]
+    out["margin_z_contact"] = (out["tip_clearance"] - out["groove_diameter"]) / 2
+    out["margin_z"] = out["margin_z_contact"] + out["chamfer_z"]
+    out["margin_y"] = out["groove_width"] / 2
+    return out

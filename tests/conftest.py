@@ -1,0 +1,29 @@
+"""Shared test setup: headless rendering, single-threaded BLAS, a JAX compile cache.
+
+Set before anything imports numpy, MuJoCo or JAX:
+* ``MUJOCO_GL=egl``: offscreen rendering without a display.
+* ``OPENBLAS_NUM_THREADS=1``: the frame model solves many tiny systems; BLAS threads
+  fighting over two cores made one plan resolution 4x slower under load.
+* a persistent JAX compilation cache under the pytest temp root, so that compiled
+  batch functions are shared across test modules and reruns.
+"""
+
+import os
+import tempfile
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+_cache = os.path.join(tempfile.gettempdir(), "asal_batch_jax_cache")
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _cache)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def plan():
+    """The default assembly plan at 1 g, resolved once for the whole session."""
+    from asal_batch.truss.script import load_plan
+
+    return load_plan()
