@@ -11,6 +11,7 @@ from __future__ import annotations
 import collections
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from asal_batch.truss.script import (
@@ -214,3 +215,24 @@ def test_bad_gravity_scale(refs):
     for g in (-1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="gravity_scale"):
             resolve(refs, gravity_scale=g)
+
+
+def test_installs_carry_their_nominal_poses(plan):
+    """VAP: 12 in back along -X, cameras 1.5 in below the insertion plane (paper §8)."""
+    import math
+
+    from asal_batch import constants as C
+
+    for ins in plan.select("1-8,60,102"):
+        goal = ins.goal_pose
+        vap_local = np.linalg.inv(goal) @ ins.vap_pose
+        assert vap_local[0, 3] == pytest.approx(-12 * C.INCH, abs=1e-9)
+        assert vap_local[2, 3] == pytest.approx(-3.8 * C.INCH, abs=1e-9)
+        # Left camera 2.3 in above the pitched centreline: 1.5 in below the plane at 12 in.
+        cam = vap_local @ np.array([-C.CAMERA_SETBACK_IN * C.INCH, C.CAMERA_Y, C.CAMERA_HEIGHT_IN * C.INCH, 1])
+        assert abs(cam[2] / C.INCH + 1.5) < 0.35  # pitching about the tool origin shifts it a little
+        pitch_vap = math.degrees(math.atan2(vap_local[2, 0], vap_local[0, 0]))
+        e_local = np.linalg.inv(goal) @ ins.pose_e
+        pitch_e = math.degrees(math.atan2(e_local[2, 0], e_local[0, 0]))
+        assert 5 <= pitch_vap <= 10 and 13 <= pitch_e <= 17  # paper §3: ~5 deg rising to ~15 deg
+        assert e_local[0, 3] == pytest.approx(-5.75 * C.INCH, abs=1e-9)

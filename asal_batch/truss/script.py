@@ -72,6 +72,10 @@ class Install:
         preinstalled: Struts already installed at either node (around the access way).
         deflection: The step's :class:`StepDeflection` (at 1 g).
         gravity_scale: Gravity scale the scenario was decided at.
+        vap_pose: Nominal vision approach point, pose A (4x4, base frame): 12 in out,
+            3.8 in below the insertion plane, cameras 1.5 in from it and aimed.
+        pose_e: Nominal pose E (4x4): 5.75 in out, with its accumulated pitch.
+        goal_pose: Goal tool frame (4x4): both grooves between the fingers.
     """
 
     number: int
@@ -90,6 +94,9 @@ class Install:
     preinstalled: tuple[int, ...]
     deflection: StepDeflection
     gravity_scale: float
+    vap_pose: np.ndarray
+    pose_e: np.ndarray
+    goal_pose: np.ndarray
 
     @property
     def two_receptacle(self) -> bool:
@@ -297,7 +304,8 @@ def resolve(refs: list[str] | None = None, truss: Truss | None = None, gravity_s
             number=number, strut=sid, name=s.name, layer=s.layer, left_node=left, right_node=right,
             receptacle_nodes=rec_nodes, new_node=new_node, scenario=scenario, movable_node=movable,
             fixed_node=fixed, separation_error=sep_err, movable_sag=sag, preinstalled=pre,
-            deflection=defl, gravity_scale=float(gravity_scale)))
+            deflection=defl, gravity_scale=float(gravity_scale), vap_pose=truss.vap_pose(sid),
+            pose_e=truss.pose_e(sid), goal_pose=truss.goal_pose(sid)))
         seen[sid] = number
         installed.append(sid)
         if new_node is not None:
