@@ -1,0 +1,365 @@
+"""Episode configuration, per-install tables and the batched episode parameters.
+
+An *episode* is one installation attempt of one strut of the assembly script. Its
+random inputs are drawn once, from (study seed, point, episode index), into an
+:class:`EpisodeParams` pytree batched along axis 0, so a batch of thousands runs
+under one ``jax.jit`` and any episode replays alone.
+
+Frames: everything is expressed in the *install frame*, the strut's nominal goal
+tool frame (:meth:`asal_batch.truss.geometry.Truss.insertion_frame`).
+
+:class:`EpisodeConfig` holds the distributions. Its defaults are the paper's
+laboratory: each field says ``paper §N`` or ``choice`` (with the reason) in its
+comment. It is static configuration (hashable, closed over by ``jit``), never
+traced.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from asal_batch import constants as C
+from asal_batch.truss.script import AssemblyPlan, Scenario
+
+IN = C.INCH
+SCENARIO_CODE = {Scenario.SINGLE: 0, Scenario.DIRECT: 1, Scenario.GREATER: 2, Scenario.LESS: 3}
+SCENARIO_NAMES = ("single", "direct", "greater", "less")
+#: Obstacle capsules kept per install (the pre-installed struts at both nodes).
+MAX_OBSTACLES = 12
+#: Stiffness standing for a rigidly held receptacle (a base node) [N m/rad or N/m].
+RIGID_STIFFNESS = 1.0e6
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeConfig:
+    """Distributions and procedure settings of a study point (static, hashable).
+
+    Lengths are metres unless the name ends in ``_in``; angles radians unless
+    ``_deg``. Sigmas are standard deviations of zero-mean normal draws.
+    """
+
+    # --- structure -------------------------------------------------------------
+    gravity_scale: float = 1.0  # paper §1.3: the laboratory is 1 g; 0 is orbit
+    strut_length_sigma: float = 0.25e-3  # choice: machined 2 m struts, +/-0.5 mm (2 sigma)
+    receptacle_misalign_sigma: float = 1.0e-3  # choice: hardware misalignment per receptacle (paper §1.1)
+    receptacle_axis_sigma_deg: float = 0.3  # choice: receptacle axis misalignment (joint mating)
+    base_position_sigma: float = 2.0e-3  # choice: rotary/linear motion base positioning, per axis
+    vibration_sigma: float = 0.1e-3  # choice: structure jitter at each image (paper §1.1 "random vibrations")
+    # --- targets ---------------------------------------------------------------
+    dot_position_sigma_in: float = 0.005  # choice: screen-printed dot placement error, per dot and axis
+    mask_shift_sigma_in: float = 0.0  # paper §7/fig. 23: rolled-back mask no longer shifts; 0.03 for laminated
+    target_pattern: str = "paper"  # "paper": opposite-side targets also match (§7); "keyed": our key dot tells them apart
+    # --- lighting and camera ------------------------------------------------------
+    lighting: str = "variable"  # paper §7: variable intensity; "fixed" for one level
+    fixed_intensity: float = 1.0  # paper §7: the level that suits 12 in
+    shadow_scale: float = 1.0  # paper §3: off-axis lighting shadows (1 = noise-model default)
+    lens: str = C.DEFAULT_LENS  # paper §3: 12 mm chosen; "6mm" fits too
+    camera_mount_sigma: float = 0.25e-3  # choice: calibrated camera mounting, per axis
+    camera_mount_rot_sigma_deg: float = 0.05  # choice
+    # --- robot ---------------------------------------------------------------------
+    robot_bias_sigma: float = 0.25 * IN  # choice: absolute positioning error of the arm (paper §1.3), per axis
+    robot_bias_rot_sigma_deg: float = 0.25  # choice
+    robot_move_sigma: float = 0.005 * IN  # choice: repeatability, fresh each move
+    vap_arrival_sigma: float = 0.1 * IN  # choice: end of the planned gross motion, per axis
+    ee_roll_stiffness: float = 2000.0  # choice (asal_batch.scene.EE_ROLL_STIFFNESS)
+    ee_roll_stiffness_spread: float = 0.1  # choice: relative spread per episode
+    # --- procedure -----------------------------------------------------------------
+    approach: str = "incremental"  # paper §5.1; "tracking" is the §9 proposal
+    approach_step_in: float = 2.0  # choice: range closed per incremental step
+    search_roll_step_deg: float = C.SEARCH_ROLL_STEP_DEG  # paper §7
+    search_roll_limit_deg: float = C.SEARCH_ROLL_LIMIT_DEG  # paper §7
+    search_yaw_step_deg: float = C.SEARCH_YAW_STEP_DEG  # paper §7
+    search_yaw_limit_deg: float = C.SEARCH_YAW_LIMIT_DEG  # paper §7
+    capture_margin_x_in: float = C.CAPTURE_MARGIN_X_IN  # paper §3: +/-0.55 in
+    capture_margin_y_in: float = C.CAPTURE_MARGIN_Y_IN  # paper §3: +/-0.25 in
+    capture_margin_z_in: float = C.CAPTURE_MARGIN_Z_IN  # paper §3: +/-0.8 in
+    joint_tolerance_deg: float = C.JOINT_MATING_TOLERANCE_DEG  # paper §4
+    relieve_roll: bool = True  # paper §5.2: relieve roll loads with force-torque
+    # --- operator (paper §6, §7) -------------------------------------------------------
+    operator_confirm_catch: float = 0.9  # choice: operator spots a wrong target when asked to confirm
+    operator_assist_success: float = 0.9  # choice: manual repositioning puts the fingers right
+    operator_retry: bool = True  # paper §6: after an abort the operator may re-run vision guidance
+    max_attempts: int = 2  # choice: one retry from the VAP
+    # --- robot time (choices, 1996 hardware) -----------------------------------------------
+    speed: float = 1.0 * IN  # m/s: guarded speed near the structure
+    turn_rate_deg: float = 2.0  # deg/s
+    image_time: float = 1.5  # s per processed image pair
+    finger_time: float = 2.0  # s per finger close or open
+    relieve_time: float = 3.0  # s per force-torque relief
+    operator_time: float = 60.0  # s per operator intervention
+    tracking_blur: float = 1.5  # noise multiplier of images taken while moving
+
+    def __post_init__(self):
+        _check_config(self)
+
+    def replace(self, **changes) -> "EpisodeConfig":
+        """A copy with some fields changed (validated)."""
+        return dataclasses.replace(self, **changes)
+
+
+def _check_config(cfg: EpisodeConfig) -> None:
+    choices = {"target_pattern": ("paper", "keyed"), "lighting": ("variable", "fixed"),
+               "lens": tuple(C.LENS_FOCAL_MM), "approach": ("incremental", "tracking")}
+    for key, allowed in choices.items():
+        if getattr(cfg, key) not in allowed:
+            raise ValueError(f"{key} = {getattr(cfg, key)!r} is not allowed; choose one of {list(allowed)}")
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if f.name in choices or isinstance(v, bool):
+            continue
+        if not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"{f.name} = {v!r} must be a finite number")
+        if v < 0:
+            raise ValueError(f"{f.name} = {v!r} must be >= 0")
+    for name in ("operator_confirm_catch", "operator_assist_success"):
+        if getattr(cfg, name) > 1:
+            raise ValueError(f"{name} = {getattr(cfg, name)!r} is a probability in [0, 1]")
+    for name in ("approach_step_in", "speed", "turn_rate_deg", "capture_margin_x_in", "capture_margin_y_in",
+                 "capture_margin_z_in", "search_roll_step_deg", "search_yaw_step_deg"):
+        if getattr(cfg, name) <= 0:
+            raise ValueError(f"{name} = {getattr(cfg, name)!r} must be > 0")
+    if int(cfg.max_attempts) != cfg.max_attempts or not 1 <= cfg.max_attempts <= 5:
+        raise ValueError(f"max_attempts = {cfg.max_attempts!r} must be an integer from 1 to 5")
+
+
+class InstallTable(NamedTuple):
+    """Per-install geometry of a plan, stacked along axis 0 (one row per install).
+
+    Index 0/1 of the side axis is the left (+Y) / right (-Y) end of the
+    end-effector. Positions are in each install's frame.
+    """
+
+    scenario: np.ndarray  # (n,) int: 0 single, 1 direct, 2 greater, 3 less
+    has_rec: np.ndarray  # (n, 2) bool: a receptacle is captured at that end
+    movable: np.ndarray  # (n,) int: side of the movable receptacle, -1 none
+    groove: np.ndarray  # (n, 2, 3) nominal groove centres
+    rec_axis: np.ndarray  # (n, 2, 3) receptacle axes (node into strut)
+    target: np.ndarray  # (n, 2, 4, 3) nominal target centre, u, v, normal
+    opposite: np.ndarray  # (n, 2, 4, 3) target of the receptacle on the far side of the node
+    opposite_ok: np.ndarray  # (n, 2) bool: such a receptacle exists and faces the robot
+    grav: np.ndarray  # (n, 2, 3) groove displacement at 1 g
+    grav_target: np.ndarray  # (n, 2, 3) target displacement at 1 g
+    influence: np.ndarray  # (n, 2, 3, n_struts) groove displacement per unit strut-length error
+    pivot: np.ndarray  # (n, 2, 3) pivot of each receptacle's compliance
+    pivot_axes: np.ndarray  # (n, 2, 3, 3) two hinge axes and the arm direction
+    stiffness: np.ndarray  # (n, 2, 3) hinge [N m/rad] and slide [N/m] stiffness
+    obstacles: np.ndarray  # (n, MAX_OBSTACLES, 2, 3) capsule end points of pre-installed struts
+    obstacle_ok: np.ndarray  # (n, MAX_OBSTACLES) bool
+    vap: np.ndarray  # (n, 4, 4) nominal VAP tool pose
+    number: np.ndarray  # (n,) install numbers
+
+
+def _rot_local(rot: np.ndarray, v: np.ndarray) -> np.ndarray:
+    return v @ rot
+
+
+def build_install_table(plan: AssemblyPlan) -> InstallTable:
+    """Stack the geometry the batch runs need for every install of a plan."""
+    truss = plan.truss
+    n = len(plan)
+    rows = {k: [] for k in InstallTable._fields}
+    for ins in plan.installs:
+        origin, rot, left, right = truss.insertion_frame(ins.strut)
+
+        def loc(p):
+            return (np.asarray(p) - origin) @ rot
+
+        has = np.array([left in ins.receptacle_nodes, right in ins.receptacle_nodes])
+        groove = np.zeros((2, 3))
+        axis = np.zeros((2, 3))
+        target = np.zeros((2, 4, 3))
+        opp = np.zeros((2, 4, 3))
+        opp_ok = np.zeros(2, bool)
+        grav = np.zeros((2, 3))
+        gravt = np.zeros((2, 3))
+        infl = np.zeros((2, 3, truss.n_struts))
+        pivot = np.zeros((2, 3))
+        paxes = np.tile(np.eye(3), (2, 1, 1))
+        stiff = np.full((2, 3), RIGID_STIFFNESS)
+        for s, node in enumerate((left, right)):
+            rec = truss.receptacle(ins.strut, node)
+            groove[s] = loc(rec.groove_centre)
+            axis[s] = rec.axis @ rot
+            target[s] = [loc(rec.target_centre), rec.target_u @ rot, rec.target_v @ rot, rec.target_normal @ rot]
+            # The receptacle on the far side of the node (paper §7, fig. 17).
+            best, best_dot = None, -0.5
+            for other in truss.struts_at(node):
+                if other == ins.strut:
+                    continue
+                r2 = truss.receptacle(other, node)
+                d = float(np.dot(r2.axis, rec.axis))
+                if d < best_dot:
+                    best, best_dot = r2, d
+            if best is not None:
+                _, rot2, _, _ = truss.insertion_frame(best.strut)
+                # Mounted like ours: facing this install's approach if its own frame agrees.
+                normal = best.target_normal @ rot
+                opp[s] = [loc(best.target_centre), best.target_u @ rot, best.target_v @ rot, normal]
+                opp_ok[s] = normal[0] < -0.5
+            else:
+                opp[s] = [np.array([0.0, 0.0, 10.0]), np.eye(3)[1], np.eye(3)[2], -np.eye(3)[0]]
+            if not has[s]:
+                continue
+            k = ins.receptacle_nodes.index(node)
+            grav[s] = ins.deflection.gravity[k] @ rot
+            gravt[s] = ins.deflection.target_gravity[k] @ rot
+            infl[s] = np.einsum("ij,ik->jk", rot, ins.deflection.influence[k])
+            comp = rot.T @ ins.deflection.compliance[k] @ rot
+            # Pivot at the least-sagging installed neighbour (see asal_batch.scene).
+            neigh = []
+            for sid in ins.preinstalled:
+                st = truss.struts[sid]
+                if node in (st.node_a, st.node_b):
+                    other = st.node_b if st.node_a == node else st.node_a
+                    neigh.append((float(np.linalg.norm(ins.deflection.nodes_gravity[other, :3])), other))
+            if neigh and np.trace(comp) > 1e-10:
+                pnode = min(neigh)[1]
+                pivot[s] = loc(truss.node_pos[pnode])
+                arm = groove[s] - pivot[s]
+                R = np.linalg.norm(arm)
+                rh = arm / R
+                gdir = np.array([0.0, 0.0, -1.0]) @ rot
+                e1 = np.cross(rh, gdir)
+                if np.linalg.norm(e1) < 1e-6:
+                    e1 = np.cross(rh, [1.0, 0.0, 0.0])
+                e1 /= np.linalg.norm(e1)
+                e2 = np.cross(e1, rh)
+                paxes[s] = [e1, e2, rh]
+                for j, e in enumerate((e1, e2)):
+                    t = np.cross(e, rh)
+                    c = float(t @ comp @ t)
+                    stiff[s, j] = min(R**2 / c, RIGID_STIFFNESS) if c > 1e-12 else RIGID_STIFFNESS
+                c = float(rh @ comp @ rh)
+                stiff[s, 2] = min(1.0 / c, RIGID_STIFFNESS) if c > 1e-12 else RIGID_STIFFNESS
+            else:
+                # Rigidly held (a base node): a stiff short pivot just behind the groove.
+                pivot[s] = groove[s] - 0.5 * axis[s]
+                paxes[s] = [np.cross(axis[s], [0.0, 0.0, 1.0]) / max(np.linalg.norm(np.cross(axis[s], [0, 0, 1.0])), 1e-9),
+                            np.zeros(3), axis[s]]
+                paxes[s, 1] = np.cross(paxes[s, 0], axis[s])
+        obst = np.zeros((MAX_OBSTACLES, 2, 3))
+        ook = np.zeros(MAX_OBSTACLES, bool)
+        for j, sid in enumerate(ins.preinstalled[:MAX_OBSTACLES]):
+            st = truss.struts[sid]
+            pa = truss.node_pos[st.node_a] + ins.deflection.nodes_gravity[st.node_a, :3]
+            pb = truss.node_pos[st.node_b] + ins.deflection.nodes_gravity[st.node_b, :3]
+            d = (pb - pa) / np.linalg.norm(pb - pa)
+            obst[j] = [loc(pa + C.RECEPTACLE_JOINT_OFFSET * d), loc(pb - C.RECEPTACLE_JOINT_OFFSET * d)]
+            ook[j] = True
+        vals = dict(scenario=SCENARIO_CODE[ins.scenario], has_rec=has,
+                    movable=-1 if ins.movable_node is None else (0 if ins.movable_node == left else 1),
+                    groove=groove, rec_axis=axis, target=target, opposite=opp, opposite_ok=opp_ok, grav=grav,
+                    grav_target=gravt, influence=infl, pivot=pivot, pivot_axes=paxes, stiffness=stiff,
+                    obstacles=obst, obstacle_ok=ook, vap=truss.local_pose(ins.strut, ins.vap_pose),
+                    number=ins.number)
+        for k, v in vals.items():
+            rows[k].append(v)
+    assert n == len(rows["number"])
+    return InstallTable(**{k: np.asarray(v) for k, v in rows.items()})
+
+
+class EpisodeParams(NamedTuple):
+    """Every random input of one installation episode (batched along axis 0).
+
+    Attributes:
+        install: Row of the install table.
+        episode: Episode index within its study point (for replay).
+        groove_offset: True groove displacement from nominal, (2, 3) [m]: gravity
+            sag x gravity_scale + strut-length errors through the influence matrix
+            + receptacle misalignment + base positioning error.
+        target_offset: True target displacement from nominal (2, 3) [m].
+        axis_tilt: Receptacle axis misalignment (2, 2) [rad] about tool X and Z.
+        fab_bias: Target fabrication bias in target coordinates (2, 3) [m].
+        intensity_scale: Multiplier of the lighting schedule (1 = nominal).
+        shadow_scale: Shadow-bias multiplier.
+        robot_bias: Absolute positioning error of the arm, (6,) [m, rad]
+            (translation, rotation vector), constant over the episode.
+        vap_error: Arrival error at the VAP, (6,) [m, rad].
+        cam_mount: Camera mounting errors (2, 6) [m, rad].
+        ee_roll_stiffness: Wrist roll stiffness of this episode [N m/rad].
+        operator_u: Uniform draws of the operator's decisions (8,).
+        key: PRNG key for per-image and per-move noise.
+    """
+
+    install: jnp.ndarray
+    episode: jnp.ndarray
+    groove_offset: jnp.ndarray
+    target_offset: jnp.ndarray
+    axis_tilt: jnp.ndarray
+    fab_bias: jnp.ndarray
+    intensity_scale: jnp.ndarray
+    shadow_scale: jnp.ndarray
+    robot_bias: jnp.ndarray
+    vap_error: jnp.ndarray
+    cam_mount: jnp.ndarray
+    ee_roll_stiffness: jnp.ndarray
+    operator_u: jnp.ndarray
+    key: jnp.ndarray
+
+
+def episode_key(seed: int, point: int, episode: int):
+    """The PRNG key of one episode: depends only on (seed, point, episode index)."""
+    k = jax.random.fold_in(jax.random.PRNGKey(seed), point)
+    return jax.random.fold_in(k, episode)
+
+
+def sample_episode(cfg: EpisodeConfig, table, key, install, episode) -> EpisodeParams:
+    """Draw one episode's parameters (pure JAX; vmap over keys for a batch).
+
+    Args:
+        cfg: Static configuration.
+        table: :class:`InstallTable` as JAX arrays.
+        key: The episode key (:func:`episode_key`).
+        install: Row of the install table (int).
+        episode: Episode index (int), kept for the outcome record.
+
+    Returns:
+        The :class:`EpisodeParams` of the episode.
+    """
+    ks = jax.random.split(key, 12)
+    n_struts = table.influence.shape[-1]
+    normal = jax.random.normal
+    strut_err = cfg.strut_length_sigma * normal(ks[0], (n_struts,))
+    fab_pos = jnp.einsum("sij,j->si", table.influence[install], strut_err)
+    mis = cfg.receptacle_misalign_sigma * normal(ks[1], (2, 3))
+    base = cfg.base_position_sigma * normal(ks[2], (3,))
+    gs = cfg.gravity_scale
+    offset = gs * table.grav[install] + fab_pos + mis + base
+    has = table.has_rec[install][:, None]
+    groove_offset = jnp.where(has, offset, 0.0)
+    # The target rides on its receptacle: same rigid displacement (its own sag term).
+    target_offset = jnp.where(has, gs * table.grav_target[install] + fab_pos + mis + base, 0.0)
+    tilt = jnp.deg2rad(cfg.receptacle_axis_sigma_deg) * normal(ks[3], (2, 2))
+    n_dots = len(C.TARGET_DOTS_IN)
+    dot_bias = cfg.dot_position_sigma_in * IN / math.sqrt(n_dots) * normal(ks[4], (2, 2))
+    mask = cfg.mask_shift_sigma_in * IN * normal(ks[5], (2, 2))
+    fab_bias = jnp.concatenate([dot_bias + mask, jnp.zeros((2, 1))], axis=1)
+    robot_bias = jnp.concatenate([cfg.robot_bias_sigma * normal(ks[6], (3,)),
+                                  jnp.deg2rad(cfg.robot_bias_rot_sigma_deg) * normal(ks[7], (3,))])
+    vap_error = jnp.concatenate([cfg.vap_arrival_sigma * normal(ks[8], (3,)),
+                                 jnp.deg2rad(0.1) * normal(ks[8], (3,))])
+    cam = jnp.concatenate([cfg.camera_mount_sigma * normal(ks[9], (2, 3)),
+                           jnp.deg2rad(cfg.camera_mount_rot_sigma_deg) * normal(ks[10], (2, 3))], axis=1)
+    k_roll = cfg.ee_roll_stiffness * jnp.exp(cfg.ee_roll_stiffness_spread * normal(ks[11], ()))
+    op = jax.random.uniform(jax.random.fold_in(key, 101), (8,))
+    return EpisodeParams(
+        install=jnp.asarray(install, jnp.int32), episode=jnp.asarray(episode, jnp.int32),
+        groove_offset=groove_offset, target_offset=target_offset, axis_tilt=tilt, fab_bias=fab_bias,
+        intensity_scale=jnp.ones(()), shadow_scale=jnp.asarray(cfg.shadow_scale, jnp.float32),
+        robot_bias=robot_bias, vap_error=vap_error, cam_mount=cam, ee_roll_stiffness=k_roll,
+        operator_u=op, key=jax.random.fold_in(key, 7))
+
+
+def sample_batch(cfg: EpisodeConfig, table, seed: int, point: int, installs, episodes) -> EpisodeParams:
+    """Draw a batch: one episode per (install row, episode index) pair."""
+    installs = jnp.asarray(installs, jnp.int32)
+    episodes = jnp.asarray(episodes, jnp.int32)
+    base = jax.random.fold_in(jax.random.PRNGKey(seed), point)
+    keys = jax.vmap(lambda e: jax.random.fold_in(base, e))(episodes)
+    return jax.vmap(lambda k, i, e: sample_episode(cfg, table, k, i, e))(keys, installs, episodes)
