@@ -1,0 +1,534 @@
+"""The paper's guidance procedure for one episode, in pure JAX (vmapped by callers).
+
+Approach and search (paper §4, §5.1, §7) are exact kinematics; the grasp
+sequence (§5.2, §6) is a fixed schedule of *slots*, one robot move each, whose
+physics is stepped by a plant (MJX or the C engine) between the controller's
+decisions. The controller only uses what the laboratory's sensors report:
+pose estimates from the camera model, the cross-fire bits and the wrist
+force-torque reading. The truth (true tool pose, receptacle positions) is used
+only by the sensor model, the plant and the outcome bookkeeping.
+
+All poses are in the install frame (the strut's nominal goal tool frame).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from asal_batch import constants as C
+from asal_batch.sensing import camera as cam_model
+from asal_batch.sensing import noise as noise_model
+from asal_batch.truss.geometry import aim_pitch
+
+IN = C.INCH
+H = C.END_EFFECTOR_LENGTH / 2
+SIDE_SIGN = jnp.array([1.0, -1.0])  # left end at +Y, right end at -Y
+#: Camera mounting in the tool frame (nominal): position and OpenCV axes.
+CAM_POS = np.array([[-C.CAMERA_SETBACK_IN * IN, s * C.CAMERA_Y, C.CAMERA_HEIGHT_IN * IN] for s in (1.0, -1.0)])
+CAM_ROT = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # columns: right=-Y, down=-Z, fwd=+X
+#: Approach ticks available (VAP, incremental steps, images at E, search) and grasp slots.
+APPROACH_TICKS = 40
+GRASP_SLOTS = 9
+
+
+class Failure(enum.IntEnum):
+    """Why an episode failed (0: it did not)."""
+
+    NONE = 0
+    TARGET_NOT_FOUND = 1
+    WRONG_TARGET = 2
+    CAPTURE_MISS_X = 3
+    CAPTURE_MISS_Y = 4
+    CAPTURE_MISS_Z = 5
+    JOINT_MISALIGNMENT = 6
+    COLLISION = 7
+    ABORTED_BY_OPERATOR = 8
+    STEP_LIMIT = 9
+
+
+FAILURE_MESSAGES = {
+    Failure.NONE: "installed",
+    Failure.TARGET_NOT_FOUND: "target not found from the VAP, by the search or by the operator",
+    Failure.WRONG_TARGET: "guided onto the target on the far side of the node",
+    Failure.CAPTURE_MISS_X: "receptacle outside the X capture zone when the fingers closed",
+    Failure.CAPTURE_MISS_Y: "receptacle outside the Y (vee-groove) capture zone when the fingers closed",
+    Failure.CAPTURE_MISS_Z: "receptacle outside the Z capture zone when the fingers closed",
+    Failure.JOINT_MISALIGNMENT: "strut and receptacle axes beyond the 2 deg joint mating tolerance",
+    Failure.COLLISION: "end-effector struck a pre-installed strut",
+    Failure.ABORTED_BY_OPERATOR: "operator aborted the installation",
+    Failure.STEP_LIMIT: "procedure did not finish within its step limit",
+}
+
+
+# ----------------------------------------------------------------------------- math
+def rotvec(w):
+    """Rotation matrix of a rotation vector (Rodrigues)."""
+    th = jnp.sqrt(jnp.sum(w * w) + 1e-30)
+    k = w / th
+    kx = jnp.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return jnp.eye(3) + jnp.sin(th) * kx + (1 - jnp.cos(th)) * (kx @ kx)
+
+
+def rot_x(a):
+    c, s = jnp.cos(a), jnp.sin(a)
+    return jnp.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_z(a):
+    c, s = jnp.cos(a), jnp.sin(a)
+    return jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def pitch_up(a):
+    """Tool pitch raising the camera axis by ``a`` (see geometry.pitch_matrix)."""
+    c, s = jnp.cos(a), jnp.sin(a)
+    return jnp.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])
+
+
+def aim(range_m):
+    """Camera-aiming pitch [rad] at a tool range [m] (smooth fit of geometry.aim_pitch)."""
+    # aim_pitch is a fixed-point solve in numpy; tabulate it for JAX.
+    return jnp.interp(range_m, _AIM_R, _AIM_P)
+
+
+_AIM_R = np.linspace(2.0, 20.0, 200) * IN
+_AIM_P = np.array([aim_pitch(r / IN) for r in _AIM_R])
+
+
+def robot_true_pose(params, p_cmd, r_cmd, key, move_sigma):
+    """Where the robot really puts the tool for a commanded pose.
+
+    The absolute positioning error is a rigid error of the robot's frame (bias per
+    episode) plus fresh repeatability noise each move.
+    """
+    rb = rotvec(params.robot_bias[3:])
+    p = rb @ p_cmd + params.robot_bias[:3] + move_sigma * jax.random.normal(key, (3,))
+    return p, rb @ r_cmd
+
+
+def camera_true(params, p_tool, r_tool, side):
+    """True camera pose: the tool pose times the nominal mount times its error."""
+    mount = params.cam_mount[side]
+    pos = p_tool + r_tool @ (jnp.asarray(CAM_POS)[side] + mount[:3])
+    rot = r_tool @ rotvec(mount[3:]) @ CAM_ROT
+    return pos, rot
+
+
+def segment_distance(p1, q1, p2, q2):
+    """Shortest distance between segments p1-q1 and p2-q2."""
+    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
+    a, e, f = d1 @ d1, d2 @ d2, d2 @ r
+    c, b = d1 @ r, d1 @ d2
+    den = a * e - b * b + 1e-12
+    s = jnp.clip((b * f - c * e) / den, 0.0, 1.0)
+    t = jnp.clip((b * s + f) / (e + 1e-12), 0.0, 1.0)
+    s = jnp.clip((b * t - c) / (a + 1e-12), 0.0, 1.0)
+    return jnp.linalg.norm((p1 + s * d1) - (p2 + t * d2))
+
+
+#: End-effector collision proxies in the tool frame: (start, end, radius) capsules
+#: around the main beam and the two camera housings (from mjcf/end_effector.xml).
+EE_PROXIES = np.array([
+    [[-0.060325, -0.8826, 0.0], [-0.060325, 0.8826, 0.0]],
+    [[-0.05715, C.CAMERA_Y, C.CAMERA_HEIGHT_IN * IN], [-0.01905, C.CAMERA_Y, C.CAMERA_HEIGHT_IN * IN]],
+    [[-0.05715, -C.CAMERA_Y, C.CAMERA_HEIGHT_IN * IN], [-0.01905, -C.CAMERA_Y, C.CAMERA_HEIGHT_IN * IN]],
+])
+EE_PROXY_RADIUS = np.array([0.035, 0.022, 0.022])
+STRUT_RADIUS = 0.5 * IN
+
+
+def collides(p_tool, r_tool, obstacles, obstacle_ok):
+    """Whether the end-effector's proxies touch any pre-installed strut."""
+    ends = jnp.einsum("ij,kej->kei", r_tool, EE_PROXIES) + p_tool  # (3, 2, 3)
+
+    def one(ob):
+        return jax.vmap(lambda e: segment_distance(e[0], e[1], ob[0], ob[1]))(ends)
+
+    dist = jax.vmap(one)(obstacles)  # (n_obs, 3)
+    hit = dist < (EE_PROXY_RADIUS + STRUT_RADIUS)[None]
+    return jnp.any(hit & obstacle_ok[:, None])
+
+
+# ----------------------------------------------------------------------------- approach
+class ApproachState(NamedTuple):
+    """Controller and bookkeeping state of the approach and search."""
+
+    p_cmd: jnp.ndarray
+    r_base: jnp.ndarray  # commanded orientation without the aiming pitch
+    range_m: jnp.ndarray  # commanded tool range to the estimated goal
+    mode: jnp.ndarray  # 0 approach, 1 search, 2 reached pose E, 3 failed
+    est: jnp.ndarray  # (2, 3) groove estimates (install frame)
+    have: jnp.ndarray  # (2,) estimate available
+    wrong: jnp.ndarray  # (2,) estimate came from the far-side target
+    search_side: jnp.ndarray  # side being searched for
+    search_k: jnp.ndarray
+    failure: jnp.ndarray
+    tick: jnp.ndarray
+    approach_steps: jnp.ndarray
+    search_steps: jnp.ndarray
+    n_confirm: jnp.ndarray
+    n_manual_id: jnp.ndarray
+    robot_time: jnp.ndarray
+    needed_search: jnp.ndarray
+    n_images: jnp.ndarray
+    n_within: jnp.ndarray  # (3,) estimates within +/-0.25 in per tool axis
+    n_angle_bad: jnp.ndarray  # angle estimates more than 5 deg off
+    id_fail_near: jnp.ndarray  # in view but not identified, range < 8 in
+    id_fail_far: jnp.ndarray  # ... range >= 8 in
+    n_in_view: jnp.ndarray
+    collided: jnp.ndarray
+
+
+def _search_table(cfg):
+    """(roll, yaw) [rad] of each search step (paper §7): roll +1..+3, -1..-3 deg at
+    yaw 0, then yaw outward one step and repeat, until the yaw limit."""
+    rolls = np.arange(cfg.search_roll_step_deg, cfg.search_roll_limit_deg + 1e-9, cfg.search_roll_step_deg)
+    yaws = np.arange(0.0, cfg.search_yaw_limit_deg + 1e-9, cfg.search_yaw_step_deg)
+    steps = [(r, y) for y in yaws for r in [*rolls, *(-rolls)]]
+    return np.radians(np.array(steps))
+
+
+def _image_side(cfg, nparams, intr, params, row, key, p_true, r_true, side, intensity):
+    """One camera's image: identification among the own and the far-side target."""
+    tgt = row.target[side]
+    vib = cfg.vibration_sigma * jax.random.normal(jax.random.fold_in(key, 3), (3,))
+    own_c = tgt[0] + params.target_offset[side] + vib
+    opp = row.opposite[side]
+    opp_c = opp[0] + params.target_offset[side] + vib
+    cands = noise_model.TargetView(
+        centre=jnp.stack([own_c, opp_c]), u=jnp.stack([tgt[1], opp[1]]),
+        v=jnp.stack([tgt[2], opp[2]]), normal=jnp.stack([tgt[3], opp[3]]))
+    pattern_ok = jnp.array([True, cfg.target_pattern == "paper"]) & jnp.array([True, row.opposite_ok[side]])
+    cpos, crot = camera_true(params, p_true, r_true, side)
+    fab = jnp.stack([params.fab_bias[side], params.fab_bias[side]])
+    sel = noise_model.select_target(nparams, key, cpos, crot, cands, pattern_ok, intensity, intr, p_true,
+                                    fab_bias=fab, shadow_scale=params.shadow_scale)
+    own = noise_model.observe(nparams, key, cpos, crot, jax.tree.map(lambda x: x[0], cands), intensity, intr,
+                              fab_bias=fab[0], shadow_scale=params.shadow_scale)
+    return sel, own
+
+
+def approach(cfg, nparams, row, params):
+    """Vision-guided approach VAP -> pose E with the target search (one episode).
+
+    Returns:
+        The final :class:`ApproachState`.
+    """
+    intr = cam_model.intrinsics(cfg.lens)
+    table = jnp.asarray(_search_table(cfg))
+    n_search = table.shape[0]
+    vap = row.vap
+    pitch0 = aim(C.VAP_RANGE_IN * IN)
+    r_base0 = vap[:3, :3] @ pitch_up(-pitch0)
+    tracking = cfg.approach == "tracking"
+    step = (0.5 if tracking else cfg.approach_step_in) * IN
+    blur = cfg.tracking_blur if tracking else 1.0
+    image_time = 0.0 if tracking else cfg.image_time
+    e_range = C.POSE_E_RANGE_IN * IN
+    depth = C.APPROACH_DEPTH_IN * IN
+    offset_gt = row.groove - row.target[:, 0]  # target -> groove, nominal rigid offset
+    blurred = nparams.replace(pixel_sigma_px=nparams.pixel_sigma_px * blur,
+                              pixel_sigma_range_px=nparams.pixel_sigma_range_px * blur)
+    two = row.has_rec[0] & row.has_rec[1]
+
+    def tick(st: ApproachState, key):
+        k_move, k_img, k_op = jax.random.split(key, 3)
+        r_cmd = st.r_base @ pitch_up(aim(st.range_m))
+        p_true, r_true = robot_true_pose(params, st.p_cmd, r_cmd, k_move, cfg.robot_move_sigma)
+        # The VAP is reached by the planned gross motion, with its own arrival error.
+        at_vap = st.tick == 0
+        p_true = p_true + jnp.where(at_vap, params.vap_error[:3], 0.0)
+        r_true = jnp.where(at_vap, rotvec(params.vap_error[3:]) @ r_true, r_true)
+        intensity = jnp.where(cfg.lighting == "variable", noise_model.variable_intensity(st.range_m),
+                              cfg.fixed_intensity) * params.intensity_scale
+        sels, owns = jax.vmap(lambda s, k: _image_side(cfg, blurred, intr, params, row, k, p_true, r_true, s,
+                                                       intensity))(jnp.arange(2), jax.random.split(k_img, 2))
+        active = st.mode <= 1
+        searching = st.mode == 1
+        look = row.has_rec & active & jnp.where(searching, jnp.arange(2) == st.search_side, True)
+        found = sels.found & look
+        # Estimates: camera frame -> tool frame (nominal mount) -> install frame (commanded pose).
+        tool = jnp.einsum("ij,sj->si", jnp.asarray(CAM_ROT), sels.obs.position) + jnp.asarray(CAM_POS)
+        tgt_est = st.p_cmd + tool @ r_cmd.T
+        groove_est = tgt_est + offset_gt
+        wrong_now = sels.index == 1
+        est = jnp.where(found[:, None], groove_est, st.est)
+        have = st.have | found
+        wrong = jnp.where(found, wrong_now, st.wrong)
+        # Statistics of the estimator (own target, whenever it was detected).
+        own_ok = owns.detected & look
+        err_tool = (owns.position - owns.true_position) @ CAM_ROT.T  # camera -> tool axes
+        within = (jnp.abs(err_tool) <= 0.25 * IN) & own_ok[:, None]
+        ang_bad = (jnp.abs(jnp.degrees(noise_model._wrap(owns.angles - owns.true_angles))) > 5.0)[:, 1:].any(-1) & own_ok
+        rng = jnp.linalg.norm(owns.true_position, axis=-1)
+        miss = owns.in_view & ~owns.detected & look
+        st = st._replace(
+            n_images=st.n_images + jnp.sum(own_ok), n_within=st.n_within + jnp.sum(within, axis=0),
+            n_angle_bad=st.n_angle_bad + jnp.sum(ang_bad), n_in_view=st.n_in_view + jnp.sum(owns.in_view & look),
+            id_fail_near=st.id_fail_near + jnp.sum(miss & (rng < 8 * IN)),
+            id_fail_far=st.id_fail_far + jnp.sum(miss & (rng >= 8 * IN)))
+        n_have = jnp.sum(have & row.has_rec)
+        n_expected = jnp.sum(row.has_rec)
+        # --- operator at the VAP: one of two expected targets located (paper §7) ------
+        confirm = at_vap & two & (n_have == 1)
+        caught = confirm & jnp.any(wrong & have) & (params.operator_u[0] < cfg.operator_confirm_catch)
+        # A caught wrong target is dropped; the operator's overlay re-identifies it below.
+        have = jnp.where(caught, have & ~wrong, have)
+        # --- nothing located: remote manual mode, operator overlay on the image (§6) ----
+        none = active & (n_have == 0) & ~searching
+        overlay_ok = owns.in_view & row.has_rec
+        manual = none | caught
+        truth = row.groove + params.groove_offset
+        op_sigma = 0.05 * IN
+        manual_est = truth + op_sigma * jax.random.normal(k_op, (2, 3))
+        est = jnp.where((manual & overlay_ok)[:, None], manual_est, est)
+        have = jnp.where(manual, have | overlay_ok, have)
+        wrong = jnp.where(manual & overlay_ok, False, wrong)
+        n_have = jnp.sum(have & row.has_rec)
+        fail_nf = manual & (n_have == 0)
+        # --- search for a missing second target (paper §7) ----------------------------
+        start_search = active & ~searching & two & (n_have == 1)
+        missing = jnp.argmin(have.astype(jnp.int32))
+        search_done = searching & have[st.search_side]
+        search_out = searching & ~have[st.search_side] & (st.search_k >= n_search)
+        # --- alignment (paper §4) -----------------------------------------------------------
+        g = est
+        d = g[0] - g[1]
+        sep = jnp.linalg.norm(d) + 1e-9
+        d_tool = st.r_base.T @ d
+        yaw = jnp.arctan2(-d_tool[0], sep)
+        roll = jnp.arctan2(d_tool[2], sep)
+        both = have[0] & have[1]
+        r_goal = jnp.where(both, st.r_base @ rot_z(yaw) @ rot_x(roll), st.r_base)
+        s_one = jnp.argmax(have.astype(jnp.int32))
+        centre_one = g[s_one] - SIDE_SIGN[s_one] * H * st.r_base[:, 1]
+        centre = jnp.where(both, 0.5 * (g[0] + g[1]), centre_one)
+        # --- moves ---------------------------------------------------------------------------
+        reached = active & ~searching & (st.range_m <= e_range + 1e-6) & (n_have == n_expected) & ~fail_nf
+        reached = reached | (active & ~searching & ~two & (st.range_m <= e_range + 1e-6) & (n_have >= 1))
+        advance = active & ~reached & ~fail_nf & ~start_search & ~searching
+        advance = advance | search_done
+        r_next = jnp.maximum(e_range, st.range_m - step)
+        p_adv = centre - r_next * r_goal[:, 0] - depth * r_goal[:, 2]
+        # Search pose k: roll (about X) and yaw outward (about Z) about the located end.
+        k = jnp.minimum(st.search_k, n_search - 1)
+        s_loc = 1 - st.search_side
+        roll_k, yaw_k = table[k, 0], table[k, 1] * SIDE_SIGN[st.search_side]
+        end_loc = st.p_cmd + st.r_base[:, 1] * SIDE_SIGN[s_loc] * H
+        rs = st.r_base @ rot_z(yaw_k) @ rot_x(roll_k)
+        p_search = end_loc + rs @ (-SIDE_SIGN[s_loc] * H * jnp.array([0.0, 1.0, 0.0]))
+        # The search starts with the located end over its target: centre from that one target.
+        search_base_p = centre_one - st.range_m * st.r_base[:, 0] - depth * st.r_base[:, 2]
+        p_cmd = jnp.where(advance, p_adv, st.p_cmd)
+        r_base = jnp.where(advance, r_goal, st.r_base)
+        range_m = jnp.where(advance, r_next, st.range_m)
+        p_cmd = jnp.where(start_search, search_base_p, p_cmd)
+        p_cmd = jnp.where(searching & ~search_done, p_search, p_cmd)
+        r_base = jnp.where(searching & ~search_done, rs, r_base)
+        mode = st.mode
+        mode = jnp.where(start_search, 1, mode)
+        mode = jnp.where(search_done, 0, mode)
+        mode = jnp.where(reached, 2, mode)
+        mode = jnp.where(fail_nf | search_out, 3, mode)
+        failure = jnp.where(fail_nf | search_out, int(Failure.TARGET_NOT_FOUND), st.failure)
+        moved = advance | start_search | (searching & ~search_done)
+        dist = jnp.linalg.norm(p_cmd - st.p_cmd)
+        hit = collides(p_true, r_true, row.obstacles, row.obstacle_ok) & active
+        robot_time = st.robot_time + jnp.where(active, image_time, 0.0) + jnp.where(moved, dist / cfg.speed, 0.0) \
+            + cfg.operator_time * (confirm.astype(jnp.float32) + jnp.any(manual).astype(jnp.float32))
+        return st._replace(
+            p_cmd=p_cmd, r_base=r_base, range_m=range_m, mode=mode, est=est, have=have, wrong=wrong,
+            search_side=jnp.where(start_search, missing, st.search_side),
+            search_k=jnp.where(searching, st.search_k + 1, jnp.where(start_search, 0, st.search_k)),
+            failure=failure, tick=st.tick + 1,
+            approach_steps=st.approach_steps + advance.astype(jnp.int32),
+            search_steps=st.search_steps + (searching & ~search_done).astype(jnp.int32),
+            n_confirm=st.n_confirm + confirm.astype(jnp.int32),
+            n_manual_id=st.n_manual_id + jnp.any(manual & overlay_ok).astype(jnp.int32),
+            robot_time=robot_time, needed_search=st.needed_search | start_search,
+            collided=st.collided | hit), None
+
+    z = jnp.zeros((), jnp.int32)
+    f0 = jnp.zeros((), jnp.float32)
+    st0 = ApproachState(
+        p_cmd=vap[:3, 3], r_base=r_base0, range_m=jnp.asarray(C.VAP_RANGE_IN * IN, jnp.float32), mode=z,
+        est=jnp.zeros((2, 3)), have=jnp.zeros(2, bool), wrong=jnp.zeros(2, bool), search_side=z, search_k=z,
+        failure=z, tick=z, approach_steps=z, search_steps=z, n_confirm=z, n_manual_id=z, robot_time=f0,
+        needed_search=jnp.zeros((), bool), n_images=z, n_within=jnp.zeros(3, jnp.int32), n_angle_bad=z,
+        id_fail_near=z, id_fail_far=z, n_in_view=z, collided=jnp.zeros((), bool))
+    keys = jax.random.split(jax.random.fold_in(params.key, 11), APPROACH_TICKS)
+    st, _ = jax.lax.scan(tick, st0, keys)
+    failure = jnp.where((st.mode <= 1) & (st.failure == 0), int(Failure.STEP_LIMIT), st.failure)
+    return st._replace(failure=failure)
+
+
+# ----------------------------------------------------------------------------- grasp
+#: Slot actions.
+NONE, CLOSE_L, CLOSE_R, CLOSE_BOTH, RELIEVE = 0, 1, 2, 3, 4
+
+
+def grasp_plan(cfg, row, ap: ApproachState):
+    """Commanded poses (slots, 3) and (slots, 3, 3) and actions of the grasp sequence.
+
+    Built from the stored estimates only (paper §5.2: the targets are no longer
+    visible). Poses exclude the force-torque roll relief, added per slot.
+    """
+    Rg = ap.r_base  # pitch removed
+    X, Y, Z = Rg[:, 0], Rg[:, 1], Rg[:, 2]
+    e, d = C.POSE_E_RANGE_IN * IN, C.APPROACH_DEPTH_IN * IN
+    g = ap.est
+    scen = row.scenario
+    m = jnp.where(row.movable >= 0, row.movable, 0)
+    f = 1 - m
+    sm, sf = SIDE_SIGN[m], SIDE_SIGN[f]
+    mid = 0.5 * (g[0] + g[1])
+    s_one = jnp.where(row.has_rec[0], 0, 1)
+    c_single = g[s_one] - SIDE_SIGN[s_one] * H * Y
+    c_final = g[f] - sf * H * Y
+    c_m = g[m] - sm * H * Y
+    eye = Rg
+
+    def pose(p, R=None):
+        return p, (eye if R is None else R)
+
+    def stack(items):
+        items = items + [items[-1]] * (GRASP_SLOTS - len(items))
+        ps = jnp.stack([p for (p, _), _ in items])
+        rs = jnp.stack([r for (_, r), _ in items])
+        acts = jnp.array([a for _, a in items])
+        return ps, rs, acts
+
+    c_dir = jnp.where(scen == 0, c_single, mid)
+    close_dir = jnp.where(scen == 0, jnp.where(s_one == 0, CLOSE_L, CLOSE_R), CLOSE_BOTH)
+    direct = stack([(pose(c_dir - e * X - d * Z), NONE), (pose(c_dir - e * X), NONE), (pose(c_dir), -1),
+                    (pose(c_dir), RELIEVE)])
+    direct = (direct[0], direct[1], direct[2].at[2].set(close_dir))
+    close_m = jnp.where(m == 0, CLOSE_L, CLOSE_R)
+    close_f = jnp.where(f == 0, CLOSE_L, CLOSE_R)
+    greater = stack([(pose(mid - e * X - d * Z), NONE), (pose(c_m - e * X - d * Z), NONE), (pose(c_m - e * X), NONE),
+                     (pose(c_m), -1), (pose(c_m), RELIEVE), (pose(0.5 * (c_m + c_final)), RELIEVE),
+                     (pose(c_final), -2), (pose(c_final), RELIEVE)])
+    greater = (greater[0], greater[1], greater[2].at[3].set(close_m).at[6].set(close_f))
+    # Separation less (fig. 22): seven maneuvers.
+    th = sm * jnp.arcsin(d / (2 * H))  # roll about the fixed end lifts the movable end into the plane
+    be = -sm * jnp.arcsin(e / (2 * H))  # yaw about the fixed end brings the movable fingers forward
+    R2 = rot_x_about(Rg, th)
+    R3 = Rg @ rot_z(be) @ rot_x(th)
+    R6 = Rg @ rot_z(be)
+    g_m_final = g[f] + sm * 2 * H * Y
+    local_m = jnp.array([0.0, 1.0, 0.0]) * sm * H
+    less = stack([(pose(mid - e * X - d * Z), NONE), (pose(c_m - e * X - d * Z), NONE),
+                  (pose(g[m] - e * X - R2 @ local_m, R2), NONE), (pose(g[m] - R3 @ local_m, R3), -1),
+                  (pose(g[m] - R3 @ local_m, R3), RELIEVE), (pose(g_m_final - R3 @ local_m, R3), RELIEVE),
+                  (pose(g_m_final - R6 @ local_m, R6), NONE), (pose(c_final), -2), (pose(c_final), RELIEVE)])
+    less = (less[0], less[1], less[2].at[3].set(close_m).at[7].set(close_f))
+    plans = [direct, direct, greater, less]
+    out = jax.tree.map(lambda *xs: jnp.stack(xs), *plans)
+    return jax.tree.map(lambda x: x[scen], out)
+
+
+def rot_x_about(Rg, th):
+    """Orientation rolled by ``th`` about the tool X axis."""
+    return Rg @ rot_x(th)
+
+
+class GraspState(NamedTuple):
+    """Controller and bookkeeping state of the grasp sequence."""
+
+    slot: jnp.ndarray
+    roll_offset: jnp.ndarray
+    captured: jnp.ndarray  # (2,)
+    done: jnp.ndarray
+    failure: jnp.ndarray
+    capture_err: jnp.ndarray  # (2, 3) [m] at each finger close
+    n_assist: jnp.ndarray
+    n_abort: jnp.ndarray
+    peak_torque: jnp.ndarray
+    robot_time: jnp.ndarray
+    collided: jnp.ndarray
+
+
+def grasp_init(ap: ApproachState) -> GraspState:
+    """Grasp state after an approach (failed approaches are already done)."""
+    return GraspState(slot=jnp.zeros((), jnp.int32), roll_offset=jnp.zeros(()), captured=jnp.zeros(2, bool),
+                      done=ap.mode != 2, failure=ap.failure, capture_err=jnp.zeros((2, 3)),
+                      n_assist=jnp.zeros((), jnp.int32), n_abort=jnp.zeros((), jnp.int32),
+                      peak_torque=jnp.zeros(()), robot_time=jnp.zeros(()), collided=jnp.zeros((), bool))
+
+
+def grasp_command(cfg, plan, gs: GraspState):
+    """The commanded pose of the current slot, with the accumulated roll relief."""
+    ps, rs, _ = plan
+    k = jnp.minimum(gs.slot, GRASP_SLOTS - 1)
+    return ps[k], rs[k] @ rot_x(gs.roll_offset)
+
+
+def grasp_after_move(cfg, params, plan, row, gs: GraspState, sense, key):
+    """Decide after the slot's move, from what the sensors report.
+
+    Args:
+        cfg: Static configuration.
+        params: Episode parameters (operator draws).
+        plan: From :func:`grasp_plan`.
+        row: Install-table row.
+        gs: Grasp state.
+        sense: Dict from the plant after the move: ``rel`` (2, 3) true groove minus
+            finger centre in the end-effector frame (for the cross-fire bits and
+            the outcome), ``torque`` (3,) wrist torque in the sensor frame,
+            ``rec_axis`` (2, 3) true receptacle axes, ``ee_y`` (3,) end-effector Y.
+        key: PRNG key.
+
+    Returns:
+        ``(grasp_state, activate)`` where ``activate`` (2,) switches on capture.
+    """
+    _, _, acts = plan
+    k = jnp.minimum(gs.slot, GRASP_SLOTS - 1)
+    act = jnp.where(gs.done, NONE, acts[k])
+    rel = sense["rel"]
+    margins = jnp.array([cfg.capture_margin_x_in, cfg.capture_margin_y_in, cfg.capture_margin_z_in]) * IN
+    # Cross-fire beam (fig. 9): blocked by the receptacle body between the jaws.
+    beam = (jnp.abs(rel[:, 0]) <= 0.5 * C.RECEPTACLE_OUTER_DIAMETER_IN * IN) & \
+           (jnp.abs(rel[:, 2]) <= 0.5 * C.FINGER_TIP_CLEARANCE_IN * IN) & (jnp.abs(rel[:, 1]) <= 1.0 * IN)
+    closing = jnp.array([(act == CLOSE_L) | (act == CLOSE_BOTH), (act == CLOSE_R) | (act == CLOSE_BOTH)])
+    closing = closing & row.has_rec & ~gs.captured
+    absent = closing & ~beam
+    assist_ok = params.operator_u[1 + jnp.minimum(gs.slot, 4)] < cfg.operator_assist_success
+    # Manual assistance (paper §6): the operator repositions the fingers onto the receptacle.
+    assisted = absent & assist_ok
+    rel_eff = jnp.where(assisted[:, None], 0.0, rel)
+    inside = jnp.all(jnp.abs(rel_eff) <= margins, axis=-1)
+    capture = closing & ~(absent & ~assist_ok) & inside
+    missed = closing & ~(absent & ~assist_ok) & ~inside
+    abort = jnp.any(absent & ~assist_ok)
+    excess = jnp.abs(rel_eff) / margins
+    miss_axis = jnp.argmax(jnp.where(missed[:, None], excess, -1.0).max(axis=0))
+    failure = gs.failure
+    failure = jnp.where(jnp.any(missed) & (failure == 0), int(Failure.CAPTURE_MISS_X) + miss_axis, failure)
+    failure = jnp.where(abort & (failure == 0), int(Failure.ABORTED_BY_OPERATOR), failure)
+    capture_err = jnp.where(closing[:, None], rel, gs.capture_err)
+    # Roll relief with the wrist force-torque reading (paper §5.2).
+    relieve = (act == RELIEVE) & cfg.relieve_roll
+    roll_offset = gs.roll_offset + jnp.where(relieve, sense["torque"][0] / params.ee_roll_stiffness, 0.0)
+    captured = gs.captured | capture
+    last = gs.slot >= GRASP_SLOTS - 1
+    all_captured = jnp.all(captured | ~row.has_rec)
+    # Joint mating check once every receptacle is held (paper §4: 2 deg).
+    mis = jnp.degrees(jnp.arccos(jnp.clip(jnp.abs(sense["rec_axis"] @ sense["ee_y"]), 0.0, 1.0)))
+    mis_bad = jnp.any((mis > cfg.joint_tolerance_deg) & row.has_rec) & all_captured & last
+    failure = jnp.where(mis_bad & (failure == 0), int(Failure.JOINT_MISALIGNMENT), failure)
+    failure = jnp.where(last & ~all_captured & (failure == 0), int(Failure.STEP_LIMIT), failure)
+    failure = jnp.where(sense["collided"] & (failure == 0), int(Failure.COLLISION), failure)
+    done = gs.done | last | (failure != 0)
+    step_time = jnp.where(gs.done, 0.0, sense["move_time"] + cfg.finger_time * jnp.any(closing)
+                          + cfg.relieve_time * relieve + cfg.operator_time * jnp.any(absent))
+    return gs._replace(
+        slot=gs.slot + 1, roll_offset=roll_offset, captured=captured, done=done, failure=failure,
+        capture_err=capture_err, n_assist=gs.n_assist + jnp.sum(assisted), n_abort=gs.n_abort + abort,
+        peak_torque=jnp.maximum(gs.peak_torque, jnp.where(gs.done, 0.0, jnp.abs(sense["torque"][0]))),
+        robot_time=gs.robot_time + step_time, collided=gs.collided | sense["collided"]), capture

@@ -1,0 +1,201 @@
+"""The grasp-phase plants: MJX (batched, jitted) and the C engine (parity reference).
+
+Both step the model of :mod:`asal_batch.plants.batch_model` and drive the same
+controller functions of :mod:`asal_batch.guidance.procedure`; they differ only
+in who integrates the physics.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from asal_batch.guidance import procedure as P
+from asal_batch.plants import batch_model as bm
+
+
+def mat_to_quat(r):
+    """Unit quaternion (w, x, y, z) of a rotation matrix (JAX, branch-free)."""
+    t = jnp.trace(r)
+    qs = jnp.stack([
+        jnp.array([1 + t, r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]),
+        jnp.array([r[2, 1] - r[1, 2], 1 + r[0, 0] - r[1, 1] - r[2, 2], r[0, 1] + r[1, 0], r[0, 2] + r[2, 0]]),
+        jnp.array([r[0, 2] - r[2, 0], r[0, 1] + r[1, 0], 1 - r[0, 0] + r[1, 1] - r[2, 2], r[1, 2] + r[2, 1]]),
+        jnp.array([r[1, 0] - r[0, 1], r[0, 2] + r[2, 0], r[1, 2] + r[2, 1], 1 - r[0, 0] - r[1, 1] + r[2, 2]]),
+    ])
+    diag = jnp.array([t, r[0, 0], r[1, 1], r[2, 2]])
+    q = qs[jnp.argmax(diag)]
+    q = q / jnp.linalg.norm(q)
+    return q * jnp.sign(q[0] + 1e-12)
+
+
+def interp_pose(p0, r0, p1, r1, a):
+    """Pose a fraction ``a`` of the way from (p0, r0) to (p1, r1) (geodesic rotation)."""
+    rel = r0.T @ r1
+    angle = jnp.arccos(jnp.clip((jnp.trace(rel) - 1) / 2, -1.0, 1.0))
+    axis = jnp.array([rel[2, 1] - rel[1, 2], rel[0, 2] - rel[2, 0], rel[1, 0] - rel[0, 1]])
+    w = axis / (2 * jnp.sin(angle) + 1e-12) * angle
+    return p0 + a * (p1 - p0), r0 @ P.rotvec(a * w)
+
+
+def wrist_targets(p0, r0, p1, r1):
+    """Wrist pose for each physics substep of one robot move (moves, then holds)."""
+    n_move = (2 * bm.SUBSTEPS) // 3
+    alphas = jnp.minimum(jnp.arange(1, bm.SUBSTEPS + 1) / n_move, 1.0)
+    ps, rs = jax.vmap(lambda a: interp_pose(p0, r0, p1, r1, a))(alphas)
+    qs = jax.vmap(mat_to_quat)(rs)
+    return ps, qs
+
+
+def sense_from(qpos_free, xmat_ee, site_xpos, xmat_rec, sensordata, row, params, p_true, r_true):
+    """What the plant reports after a move (the controller reads only ``torque``)."""
+    rel = jnp.stack([xmat_ee.T @ (site_xpos[3] - site_xpos[1]), xmat_ee.T @ (site_xpos[4] - site_xpos[2])])
+    # True receptacle axes: nominal axis turned by the pivot's rotation and its misalignment.
+    axes = jnp.einsum("sij,sj->si", xmat_rec, row.rec_axis)
+    tilt = params.axis_tilt
+    axes = jax.vmap(lambda a, t: P.rot_x(t[0]) @ P.rot_z(t[1]) @ a)(axes, tilt)
+    return {"rel": rel, "torque": sensordata[3:6], "rec_axis": axes, "ee_y": xmat_ee[:, 1],
+            "collided": P.collides(p_true, r_true, row.obstacles, row.obstacle_ok)}
+
+
+def _slot_controller(cfg, params, row, plan, gs, key):
+    """Commanded and true pose of the next move."""
+    p_cmd, r_cmd = P.grasp_command(cfg, plan, gs)
+    p_true, r_true = P.robot_true_pose(params, p_cmd, r_cmd, key, cfg.robot_move_sigma)
+    return p_cmd, r_cmd, p_true, r_true
+
+
+def run_grasp_mjx(cfg, table, params, ap, fields):
+    """Batched grasp sequences in MJX (call under jit).
+
+    Args:
+        cfg: Static configuration.
+        table: Install table (JAX arrays).
+        params: Batched episode parameters.
+        ap: Batched approach states.
+        fields: Per-episode model fields (``batch_model.episode_fields``), JAX arrays.
+
+    Returns:
+        Batched final :class:`~asal_batch.guidance.procedure.GraspState`.
+    """
+    from mujoco import mjx
+
+    mx = mjx.put_model(bm._template())
+    batched = {k: fields[k] for k in bm.MODEL_FIELDS}
+    in_axes = jax.tree.map(lambda _: None, mx).replace(**{k: 0 for k in bm.MODEL_FIELDS})
+    mxb = mx.replace(**batched)
+
+    def one(m, p, a, qpos0):
+        row = jax.tree.map(lambda x: x[p.install], table)
+        plan = P.grasp_plan(cfg, row, a)
+        gs = P.grasp_init(a)
+        d = mjx.make_data(m).replace(qpos=qpos0)
+        # Start at pose E as the approach left it (true pose).
+        r_e = a.r_base @ P.pitch_up(P.aim(a.range_m))
+        p0, r0 = P.robot_true_pose(p, a.p_cmd, r_e, jax.random.fold_in(p.key, 21), 0.0)
+        keys = jax.random.split(jax.random.fold_in(p.key, 23), P.GRASP_SLOTS)
+
+        def slot(carry, key):
+            d, gs, p_prev, r_prev, active = carry
+            _, _, p_true, r_true = _slot_controller(cfg, p, row, plan, gs, key)
+            ps, qs = wrist_targets(p_prev, r_prev, p_true, r_true)
+            d = d.replace(eq_active=active)
+
+            def sub(d, pq):
+                pw, qw = pq
+                d = d.replace(qpos=d.qpos.at[0:3].set(pw).at[3:7].set(qw), qvel=d.qvel.at[0:6].set(0.0))
+                return mjx.step(m, d), None
+
+            d, _ = jax.lax.scan(sub, d, (ps, qs))
+            sense = sense_from(d.qpos[:7], d.xmat[2], d.site_xpos, d.xmat[3:5], d.sensordata, row, p,
+                               p_true, r_true)
+            sense["move_time"] = jnp.linalg.norm(p_true - p_prev) / cfg.speed
+            gs2, capture = P.grasp_after_move(cfg, p, plan, row, gs, sense, key)
+            gs2 = jax.tree.map(lambda new, old: jnp.where(gs.done, old, new), gs2, gs)
+            active = active | (capture & ~gs.done)
+            return (d, gs2, p_true, r_true, active), None
+
+        carry = (d, gs, p0, r0, jnp.zeros(2, bool))
+        (d, gs, _, _, _), _ = jax.lax.scan(slot, carry, keys)
+        return gs
+
+    return jax.vmap(one, in_axes=(in_axes, 0, 0, 0))(mxb, params, ap, fields["qpos0"])
+
+
+def run_grasp_native(cfg, table, params, ap, fields):
+    """The same grasp sequences with the MuJoCo C engine (one ``MjData`` per episode).
+
+    The controller and sensing functions are the same jitted JAX code as the MJX
+    plant's, batched over episodes; the physics substeps run in C.
+    """
+    import mujoco
+
+    B = int(np.asarray(params.install).shape[0])
+    models, datas = [], []
+    for i in range(B):
+        m = bm.compile_template()
+        for k in bm.MODEL_FIELDS:
+            getattr(m, k)[:] = np.asarray(fields[k][i])
+        d = mujoco.MjData(m)
+        d.qpos[:] = np.asarray(fields["qpos0"][i])
+        mujoco.mj_forward(m, d)
+        models.append(m)
+        datas.append(d)
+
+    @jax.jit
+    def start(params, ap):
+        def one(p, a):
+            row = jax.tree.map(lambda x: x[p.install], table)
+            r_e = a.r_base @ P.pitch_up(P.aim(a.range_m))
+            p0, r0 = P.robot_true_pose(p, a.p_cmd, r_e, jax.random.fold_in(p.key, 21), 0.0)
+            return P.grasp_plan(cfg, row, a), P.grasp_init(a), p0, r0
+        return jax.vmap(one)(params, ap)
+
+    @jax.jit
+    def command(params, plan, gs, k):
+        def one(p, pl, g):
+            row = jax.tree.map(lambda x: x[p.install], table)
+            key = jax.random.split(jax.random.fold_in(p.key, 23), P.GRASP_SLOTS)[k]
+            return _slot_controller(cfg, p, row, pl, g, key)
+        return jax.vmap(one)(params, plan, gs)
+
+    @jax.jit
+    def targets(p_prev, r_prev, p_true, r_true):
+        return jax.vmap(wrist_targets)(p_prev, r_prev, p_true, r_true)
+
+    @jax.jit
+    def decide(params, plan, gs, obs, p_true, r_true, p_prev, k):
+        def one(p, pl, g, o, pt, rt, pp):
+            row = jax.tree.map(lambda x: x[p.install], table)
+            key = jax.random.split(jax.random.fold_in(p.key, 23), P.GRASP_SLOTS)[k]
+            sense = sense_from(None, o["xmat_ee"], o["site_xpos"], o["xmat_rec"], o["sensordata"], row, p, pt, rt)
+            sense["move_time"] = jnp.linalg.norm(pt - pp) / cfg.speed
+            g2, capture = P.grasp_after_move(cfg, p, pl, row, g, sense, key)
+            g2 = jax.tree.map(lambda new, old: jnp.where(g.done, old, new), g2, g)
+            return g2, capture & ~g.done
+        return jax.vmap(one)(params, plan, gs, obs, p_true, r_true, p_prev)
+
+    plan, gs, p_prev, r_prev = start(params, ap)
+    active = np.zeros((B, 2), bool)
+    for k in range(P.GRASP_SLOTS):
+        _, _, p_true, r_true = command(params, plan, gs, k)
+        ps, qs = (np.asarray(x) for x in targets(p_prev, r_prev, p_true, r_true))
+        obs = {"xmat_ee": np.zeros((B, 3, 3)), "site_xpos": np.zeros((B, 5, 3)),
+               "xmat_rec": np.zeros((B, 2, 3, 3)), "sensordata": np.zeros((B, 6))}
+        for i in range(B):
+            m, d = models[i], datas[i]
+            d.eq_active[:] = active[i]
+            for j in range(bm.SUBSTEPS):
+                d.qpos[0:3] = ps[i, j]
+                d.qpos[3:7] = qs[i, j]
+                d.qvel[0:6] = 0.0
+                mujoco.mj_step(m, d)
+            obs["xmat_ee"][i] = d.xmat[2].reshape(3, 3)
+            obs["site_xpos"][i] = d.site_xpos
+            obs["xmat_rec"][i] = d.xmat[3:5].reshape(2, 3, 3)
+            obs["sensordata"][i] = d.sensordata
+        gs, capture = decide(params, plan, gs, obs, p_true, r_true, p_prev, k)
+        active = active | np.asarray(capture)
+        p_prev, r_prev = p_true, r_true
+    return gs

@@ -1,0 +1,173 @@
+"""Run batches of installation episodes and collect one outcome row per episode.
+
+Flow of one batch: sample the episode parameters (jit) -> approach and search
+(jit, exact kinematics) -> per-episode physics fields (host, numpy) -> grasp
+sequences with physics (one jit around the whole batch for MJX; the C engine for
+the native plant) -> outcome rows. Batches have a fixed size (the last one is
+padded), so a study compiles once per batch shape.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+
+from asal_batch import constants as C
+from asal_batch.episode import SCENARIO_NAMES, EpisodeConfig, build_install_table, sample_batch
+from asal_batch.guidance import procedure as P
+from asal_batch.plants import batch_model as bm
+from asal_batch.plants import grasp as G
+from asal_batch.sensing.noise import NoiseModelParams
+
+IN = C.INCH
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled(cfg: EpisodeConfig, nparams_key, backend: str):
+    nparams = NoiseModelParams.from_dict(dict(nparams_key)) if nparams_key else NoiseModelParams()
+
+    def approach_batch(table, params):
+        def one(p):
+            row = jax.tree.map(lambda x: x[p.install], table)
+            return P.approach(cfg, nparams, row, p)
+        return jax.vmap(one)(params)
+
+    sample = jax.jit(lambda table, seed, point, inst, eps: sample_batch(cfg, table, seed, point, inst, eps),
+                     static_argnums=())
+    return {
+        "sample": sample,
+        "approach": jax.jit(approach_batch),
+        "grasp_mjx": jax.jit(lambda table, params, ap, fields: G.run_grasp_mjx(cfg, table, params, ap, fields)),
+    }
+
+
+class Runner:
+    """Runs episodes of one assembly plan (the install table is built once)."""
+
+    def __init__(self, plan, noise_params: NoiseModelParams | None = None):
+        """Args:
+            plan: The resolved :class:`~asal_batch.truss.script.AssemblyPlan`.
+            noise_params: Camera-model parameters (defaults, or a calibrated file).
+        """
+        self.plan = plan
+        self.table_np = build_install_table(plan)
+        self.table = jax.tree.map(jnp.asarray, self.table_np)
+        self.noise_params = noise_params or NoiseModelParams()
+
+    def run_batch(self, cfg: EpisodeConfig, installs: np.ndarray, episodes: np.ndarray, seed: int,
+                  point: int = 0, backend: str = "mjx") -> pd.DataFrame:
+        """Run one batch of episodes.
+
+        Args:
+            cfg: Study-point configuration.
+            installs: Install-table rows, one per episode.
+            episodes: Episode indices (the replay key with ``seed`` and ``point``).
+            seed: Study seed.
+            point: Study point index.
+            backend: ``"mjx"`` or ``"mujoco"``.
+
+        Returns:
+            One outcome row per episode.
+        """
+        if backend not in ("mjx", "mujoco"):
+            raise ValueError(f"backend {backend!r} is not one of 'mjx', 'mujoco'")
+        key = tuple(sorted(self.noise_params.to_dict().items()))
+        fns = _compiled(cfg, key, backend)
+        installs = np.asarray(installs, np.int32)
+        episodes = np.asarray(episodes, np.int32)
+        params = fns["sample"](self.table, seed, point, installs, episodes)
+        ap = fns["approach"](self.table, params)
+        fields = bm.episode_fields(self.table_np, installs, np.asarray(params.groove_offset),
+                                   np.asarray(params.ee_roll_stiffness))
+        if backend == "mjx":
+            gs = fns["grasp_mjx"](self.table, params, ap, {k: jnp.asarray(v) for k, v in fields.items()})
+        else:
+            gs = G.run_grasp_native(cfg, self.table, params, ap, fields)
+        return outcome_frame(self.table_np, params, ap, gs, seed, point)
+
+
+def outcome_frame(table, params, ap, gs, seed, point) -> pd.DataFrame:
+    """One row per episode from the batched states (host arrays)."""
+    a = jax.tree.map(np.asarray, ap)
+    g = jax.tree.map(np.asarray, gs)
+    p = jax.tree.map(np.asarray, params)
+    inst = p.install
+    failure = np.where(a.failure != 0, a.failure, g.failure)
+    wrong = (a.wrong & a.have & table.has_rec[inst]).any(axis=1)
+    # A wrong stored target is the root cause of whatever then went wrong.
+    failure = np.where((failure != 0) & wrong, int(P.Failure.WRONG_TARGET), failure)
+    success = failure == 0
+    err = g.capture_err / IN
+    cols = {
+        "seed": seed, "point": point, "episode": p.episode, "install": table.number[inst],
+        "scenario": np.array(SCENARIO_NAMES)[table.scenario[inst]], "success": success,
+        "failure": [P.Failure(int(f)).name.lower() for f in failure],
+        "interventions_confirm": a.n_confirm, "interventions_manual_id": a.n_manual_id,
+        "interventions_assist": g.n_assist, "interventions_abort": g.n_abort,
+        "search_steps": a.search_steps, "approach_steps": a.approach_steps, "needed_search": a.needed_search,
+        "search_found": a.needed_search & (a.failure != int(P.Failure.TARGET_NOT_FOUND)),
+        "wrong_target": wrong,
+    }
+    for s, side in enumerate("lr"):
+        for ax, name in enumerate("xyz"):
+            cols[f"capture_err_{name}_{side}_in"] = np.where(table.has_rec[inst, s], err[:, s, ax], np.nan)
+    cols.update({
+        "peak_wrist_torque_nm": g.peak_torque, "robot_time_s": a.robot_time + g.robot_time,
+        "images": a.n_images, "within_x": a.n_within[:, 0], "within_y": a.n_within[:, 1],
+        "within_z": a.n_within[:, 2], "angle_off_5deg": a.n_angle_bad, "in_view": a.n_in_view,
+        "id_fail_below_8in": a.id_fail_near, "id_fail_above_8in": a.id_fail_far,
+        "collided": a.collided | g.collided,
+    })
+    # Every sampled parameter, flattened.
+    for name in ("groove_offset", "target_offset", "fab_bias", "robot_bias", "vap_error", "cam_mount",
+                 "axis_tilt"):
+        v = getattr(p, name).reshape(len(inst), -1)
+        for j in range(v.shape[1]):
+            cols[f"p_{name}_{j}"] = v[:, j]
+    cols["p_ee_roll_stiffness"] = p.ee_roll_stiffness
+    return pd.DataFrame(cols)
+
+
+def run_episodes(plan, cfg: EpisodeConfig, installs, episodes_per_install: int, seed: int = 0, point: int = 0,
+                 backend: str = "mjx", batch_size: int = 1024, progress=None,
+                 runner: Runner | None = None) -> pd.DataFrame:
+    """Run ``episodes_per_install`` episodes of each listed install.
+
+    Args:
+        plan: The assembly plan.
+        cfg: Configuration of the study point.
+        installs: Install numbers (1-based).
+        episodes_per_install: Episodes per install.
+        seed: Study seed.
+        point: Study point index.
+        backend: ``"mjx"`` or ``"mujoco"``.
+        batch_size: Episodes per jitted batch (the last batch is padded).
+        progress: Optional callable ``progress(n_done, n_total)``.
+        runner: Reuse a :class:`Runner` (its compiled functions are cached per config).
+
+    Returns:
+        The outcome table, one row per episode, in (install, episode) order.
+    """
+    runner = runner or Runner(plan)
+    rows = np.array([n - 1 for n in installs], np.int32)
+    n = len(rows) * episodes_per_install
+    inst = np.repeat(rows, episodes_per_install)
+    # Episode indices count over the whole point so each is unique for replay.
+    eps = np.arange(n, dtype=np.int32)
+    frames = []
+    for start in range(0, n, batch_size):
+        sl = slice(start, min(start + batch_size, n))
+        k = sl.stop - sl.start
+        bi = np.pad(inst[sl], (0, batch_size - k), mode="edge") if k < batch_size else inst[sl]
+        be = np.pad(eps[sl], (0, batch_size - k), mode="edge") if k < batch_size else eps[sl]
+        df = runner.run_batch(cfg, bi, be, seed, point, backend)
+        frames.append(df.iloc[:k])
+        if progress is not None:
+            progress(sl.stop, n)
+    return pd.concat(frames, ignore_index=True)
