@@ -245,7 +245,15 @@ def build_install_table(plan: AssemblyPlan) -> InstallTable:
                 paxes[s, 1] = np.cross(paxes[s, 0], axis[s])
         obst = np.zeros((MAX_OBSTACLES, 2, 3))
         ook = np.zeros(MAX_OBSTACLES, bool)
-        for j, sid in enumerate(ins.preinstalled[:MAX_OBSTACLES]):
+        arms = set()
+        if ins.movable_node is not None:
+            # The movable receptacle's own supporting strut moves with it: not an obstacle.
+            for sid in ins.preinstalled:
+                st = truss.struts[sid]
+                if ins.movable_node in (st.node_a, st.node_b):
+                    arms.add(sid)
+        kept = [sid for sid in ins.preinstalled if sid not in arms][:MAX_OBSTACLES]
+        for j, sid in enumerate(kept):
             st = truss.struts[sid]
             pa = truss.node_pos[st.node_a] + ins.deflection.nodes_gravity[st.node_a, :3]
             pb = truss.node_pos[st.node_b] + ins.deflection.nodes_gravity[st.node_b, :3]

@@ -514,7 +514,8 @@ def grasp_after_move(cfg, params, plan, row, gs: GraspState, sense, key):
     capture_err = jnp.where(closing[:, None], rel, gs.capture_err)
     # Roll relief with the wrist force-torque reading (paper §5.2).
     relieve = (act == RELIEVE) & cfg.relieve_roll
-    roll_offset = gs.roll_offset + jnp.where(relieve, sense["torque"][0] / params.ee_roll_stiffness, 0.0)
+    # The sensor reads the load the twisted wrist spring carries: roll the wrist to unload it.
+    roll_offset = gs.roll_offset - jnp.where(relieve, sense["torque"][0] / params.ee_roll_stiffness, 0.0)
     captured = gs.captured | capture
     last = gs.slot >= GRASP_SLOTS - 1
     all_captured = jnp.all(captured | ~row.has_rec)

@@ -38,11 +38,11 @@ import numpy as np
 
 from asal_batch import constants as C
 
-#: Physics time step [s] and steps per robot move. choice: 20 ms steps keep the
-#: stiffest explicit spring stable (armature caps its frequency, below); 15 steps
+#: Physics time step [s] and steps per robot move. choice: 10 ms steps keep the
+#: stiffest explicit spring stable (armature caps its frequency, below); 30 steps
 #: (0.3 s) let the critically damped joints settle after each move.
-TIMESTEP = 0.02
-SUBSTEPS = 15
+TIMESTEP = 0.01
+SUBSTEPS = 30
 #: Highest natural frequency allowed to a joint [rad/s]; stiffer joints get armature.
 MAX_OMEGA = 20.0
 #: Lumped mass of a node with its receptacles [kg] for the pivot's dynamics. choice.
@@ -51,8 +51,10 @@ NODE_MASS = 2.0
 EE_ROLL_INERTIA = 5.4
 #: Critical damping ratio of every compliant joint. choice: settles without ringing.
 DAMPING_RATIO = 1.0
-#: Capture constraint: stiffness [N/m] and damping [N s/m] (MuJoCo negative solref). choice.
-CAPTURE_SOLREF = (-2.0e5, -4.0e3)
+#: Capture constraint solref (time constant [s], damping ratio). choice: the time
+#: constant is MuJoCo's stable minimum of two steps; a stiffer (mass-independent)
+#: constraint went unstable against the 5.4 kg m^2 end-effector roll inertia.
+CAPTURE_SOLREF = (2 * TIMESTEP, 1.0)
 
 JOINTS = ("l_hinge0", "l_hinge1", "l_slide", "r_hinge0", "r_hinge1", "r_slide", "ee_roll")
 

@@ -123,7 +123,7 @@ def run_grasp_mjx(cfg, table, params, ap, fields):
     return jax.vmap(one, in_axes=(in_axes, 0, 0, 0))(mxb, params, ap, fields["qpos0"])
 
 
-def run_grasp_native(cfg, table, params, ap, fields):
+def run_grasp_native(cfg, table, params, ap, fields, trace=None):
     """The same grasp sequences with the MuJoCo C engine (one ``MjData`` per episode).
 
     The controller and sensing functions are the same jitted JAX code as the MJX
@@ -196,6 +196,8 @@ def run_grasp_native(cfg, table, params, ap, fields):
             obs["xmat_rec"][i] = d.xmat[3:5].reshape(2, 3, 3)
             obs["sensordata"][i] = d.sensordata
         gs, capture = decide(params, plan, gs, obs, p_true, r_true, p_prev, k)
+        if trace is not None:
+            trace.append({"obs": obs, "gs": jax.tree.map(np.asarray, gs), "p_true": np.asarray(p_true)})
         active = active | np.asarray(capture)
         p_prev, r_prev = p_true, r_true
     return gs
