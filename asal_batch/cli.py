@@ -160,13 +160,204 @@ def _run_truss(args: argparse.Namespace) -> int:
     return 0
 
 
-#: The subcommands, in the order ``--help`` lists them. Later ones (``run``,
-#: ``validate``, ``report``, ``replay``) are added here.
+# -- run -----------------------------------------------------------------------------------
+
+#: Exit code after Ctrl-C (128 + SIGINT), the shell's convention.
+EXIT_INTERRUPTED = 130
+
+
+def _add_run_arguments(p: argparse.ArgumentParser) -> None:
+    # Numbers are read as text and converted by _run_overrides, so a bad value gets
+    # the same one-line "asal-batch: error:" as a bad value in the file, and the
+    # backend is checked by the study validator rather than argparse's choices.
+    p.add_argument("study", metavar="STUDY.toml", help="the study file (see studies/README.md)")
+    p.add_argument("--episodes", metavar="N", default=None, help="episodes per install (overrides the file)")
+    p.add_argument("--installs", metavar="SPEC", default=None,
+                   help='installs to run: "all", "1-8,20", ... (overrides the file)')
+    p.add_argument("--backend", metavar="mjx|mujoco", default=None,
+                   help="physics backend: mjx (batched JAX) or mujoco (C engine) (overrides the file)")
+    p.add_argument("--out", metavar="DIR", default=None,
+                   help="results directory (default results/<study name>)")
+    p.add_argument("--seed", metavar="S", default=None, help="study seed (overrides the file)")
+    p.add_argument("--batch-size", metavar="B", default=None, help="episodes per jitted batch (overrides the file)")
+
+
+def _run_overrides(args: argparse.Namespace) -> dict:
+    """The ``[study]`` values the options override, integers converted."""
+    from asal_batch.study.config import StudyError
+
+    out = {"installs": args.installs, "backend": args.backend}
+    for key, flag in (("episodes", "--episodes"), ("seed", "--seed"), ("batch_size", "--batch-size")):
+        text = getattr(args, key)
+        if text is None:
+            continue
+        try:
+            out[key] = int(text)
+        except ValueError:
+            raise StudyError(f"{flag} {text!r} must be an integer") from None
+    return out
+
+
+def _check_out_dir(out: str) -> bool:
+    """Make the results directory and prove it writable before the (long) run.
+
+    Returns:
+        True when this call created it (so an interrupted run can remove it again).
+    """
+    import tempfile
+
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ValueError(f"--out {out!r} is a file, not a directory")
+    created = not os.path.exists(out)
+    os.makedirs(out, exist_ok=True)
+    with tempfile.NamedTemporaryFile(dir=out, prefix=".write-test-"):
+        pass
+    return created
+
+
+def _write_results(out: str, files: dict[str, Callable[[str], None]]) -> list[str]:
+    """Write each result file to a temporary name in ``out``, then rename all of them.
+
+    A rename within a directory is atomic, so a reader (or an interrupted run) never
+    sees a half-written parquet file; all files are written before any is renamed so
+    that a failure while writing leaves the previous results whole.
+
+    Args:
+        out: Results directory.
+        files: File name -> function writing that file to the path it is given.
+
+    Returns:
+        The paths written.
+    """
+    import tempfile
+
+    temps = {}
+    try:
+        for name, write in files.items():
+            fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{name}.", suffix=".tmp")
+            os.close(fd)
+            temps[name] = tmp
+            write(tmp)
+        paths = []
+        for name, tmp in temps.items():
+            final = os.path.join(out, name)
+            os.replace(tmp, final)
+            paths.append(final)
+        return paths
+    finally:
+        for tmp in temps.values():
+            if os.path.exists(tmp):
+                os.remove(tmp)
+
+
+def _summary_markdown(study, n_episodes: int, wall_s: float, text: str) -> str:
+    given = ", ".join(f"{k} = {v!r}" for k, v in study.overrides) or "none"
+    lines = [f"# {study.name}", ""]
+    if study.description:
+        lines += [study.description, ""]
+    lines += [
+        f"- study file: `{study.path}` (resolved copy: `study.toml`)",
+        f"- command-line overrides: {given}",
+        f"- installs: {study.installs}; episodes per install: {study.episodes}; total: {n_episodes}",
+        f"- seed {study.seed}; backend {study.backend}; batch size {study.batch_size}",
+        f"- assembly script: {study.script or 'packaged default'}",
+        f"- wall time: {wall_s:.1f} s",
+        "",
+        "```text",
+        text.rstrip("\n"),
+        "```",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _write_text(path: str, text: str) -> None:
+    with open(path, "w", encoding="utf-8") as fh:
+        fh.write(text)
+
+
+def _run_run(args: argparse.Namespace) -> int:
+    # What the interrupt handler needs to say what happened and to tidy up.
+    state = {"out": None, "created": False, "done": 0, "total": None}
+    try:
+        return _run_study(args, state)
+    except KeyboardInterrupt:
+        # Nothing partial is kept (resuming a run is later work): remove the
+        # directory this run made if it is still empty.
+        if state["created"]:
+            try:
+                os.rmdir(state["out"])
+            except OSError:
+                pass
+        where = (f"after {state['done']} of {state['total']} episodes" if state["total"] is not None
+                 else "before the run started")
+        print(f"{PROG}: interrupted {where}; nothing was written", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _run_study(args: argparse.Namespace, state: dict) -> int:
+    import time
+
+    from asal_batch.study.config import load_study
+
+    # Everything the run needs is checked here, before JAX compiles anything.
+    study = load_study(args.study, _run_overrides(args))
+    plan = study.plan()
+    installs = study.install_numbers(plan)
+    n_total = len(installs) * study.episodes
+    out = args.out or os.path.join("results", study.name)
+    state["out"] = out
+    state["created"] = _check_out_dir(out)
+
+    import tqdm
+
+    from asal_batch.runner import Runner, run_episodes
+    from asal_batch.study.summary import summarize
+
+    print(f"{study.name}: {n_total} episodes ({len(installs)} installs x {study.episodes}), "
+          f"backend {study.backend}, batch {study.batch_size}, seed {study.seed} -> {out}", file=sys.stderr)
+    state["total"] = n_total
+    # disable=None: the bar shows on a terminal and stays out of logs and pipes.
+    bar = tqdm.tqdm(total=n_total, desc=study.name, unit="ep", file=sys.stderr, disable=None,
+                    dynamic_ncols=True)
+
+    def progress(done: int, total: int) -> None:
+        state["done"] = done
+        bar.update(done - bar.n)
+
+    t0 = time.perf_counter()
+    try:
+        df = run_episodes(plan, study.config, installs, study.episodes, seed=study.seed, point=0,
+                          backend=study.backend, batch_size=study.batch_size, progress=progress,
+                          runner=Runner(plan))
+    finally:
+        bar.close()
+    wall = time.perf_counter() - t0
+    text = summarize(df)
+    paths = _write_results(out, {
+        "episodes.parquet": lambda p: df.to_parquet(p, index=False),
+        "study.toml": lambda p: _write_text(p, study.to_toml()),
+        "summary.md": lambda p: _write_text(p, _summary_markdown(study, n_total, wall, text)),
+    })
+    print(f"{study.name}: {n_total} episodes in {wall:.1f} s ({n_total / max(wall, 1e-9):.1f} episodes/s)",
+          file=sys.stderr)
+    print(text, end="")
+    print("wrote " + ", ".join(paths))
+    return 0
+
+
+#: The subcommands, in the order ``--help`` lists them. Later ones (``validate``,
+#: ``report``, ``replay``) are added here.
 SUBCOMMANDS: dict[str, Subcommand] = {
     "truss": Subcommand(
         help="print the assembly script with the scenario of each install, or render a VAP view",
         add_arguments=_add_truss_arguments,
         run=_run_truss,
+    ),
+    "run": Subcommand(
+        help="run a study file: episodes of the listed installs, outcome table and summary",
+        add_arguments=_add_run_arguments,
+        run=_run_run,
     ),
 }
 

@@ -117,6 +117,8 @@ def outcome_frame(table, params, ap, gs, seed, point) -> pd.DataFrame:
     for s, side in enumerate("lr"):
         for ax, name in enumerate("xyz"):
             cols[f"capture_err_{name}_{side}_in"] = np.where(table.has_rec[inst, s], err[:, s, ax], np.nan)
+    for s, side in enumerate("lr"):
+        cols[f"misalignment_{side}_deg"] = np.where(table.has_rec[inst, s], g.misalign_deg[:, s], np.nan)
     cols.update({
         "peak_wrist_torque_nm": g.peak_torque, "robot_time_s": a.robot_time + g.robot_time,
         "images": a.n_images, "within_x": a.n_within[:, 0], "within_y": a.n_within[:, 1],

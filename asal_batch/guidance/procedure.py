@@ -132,25 +132,30 @@ def segment_distance(p1, q1, p2, q2):
     return jnp.linalg.norm((p1 + s * d1) - (p2 + t * d2))
 
 
-#: End-effector collision proxies in the tool frame: (start, end, radius) capsules
-#: around the main beam and the two camera housings (from mjcf/end_effector.xml).
+#: End-effector collision proxies in the tool frame: capsules (start, end) with radii.
+#: The main beam (a 3 x 2 in box, mjcf/end_effector.xml) is two capsules of its half
+#: height side by side, which hugs the box within its rounded edges; each camera
+#: housing (3 x 2 x 1 in) is one capsule along X.
+_BEAM_X, _BEAM_Y, _BEAM_HZ = -0.060325, 0.8826 - 0.0254, 0.0254
+_CAM_Z = C.CAMERA_HEIGHT_IN * IN
 EE_PROXIES = np.array([
-    [[-0.060325, -0.8826, 0.0], [-0.060325, 0.8826, 0.0]],
-    [[-0.05715, C.CAMERA_Y, C.CAMERA_HEIGHT_IN * IN], [-0.01905, C.CAMERA_Y, C.CAMERA_HEIGHT_IN * IN]],
-    [[-0.05715, -C.CAMERA_Y, C.CAMERA_HEIGHT_IN * IN], [-0.01905, -C.CAMERA_Y, C.CAMERA_HEIGHT_IN * IN]],
+    [[_BEAM_X - 0.0127, -_BEAM_Y, 0.0], [_BEAM_X - 0.0127, _BEAM_Y, 0.0]],
+    [[_BEAM_X + 0.0127, -_BEAM_Y, 0.0], [_BEAM_X + 0.0127, _BEAM_Y, 0.0]],
+    [[-0.0508, C.CAMERA_Y, _CAM_Z], [-0.0254, C.CAMERA_Y, _CAM_Z]],
+    [[-0.0508, -C.CAMERA_Y, _CAM_Z], [-0.0254, -C.CAMERA_Y, _CAM_Z]],
 ])
-EE_PROXY_RADIUS = np.array([0.035, 0.022, 0.022])
+EE_PROXY_RADIUS = np.array([_BEAM_HZ, _BEAM_HZ, 0.0127, 0.0127])
 STRUT_RADIUS = 0.5 * IN
 
 
 def collides(p_tool, r_tool, obstacles, obstacle_ok):
     """Whether the end-effector's proxies touch any pre-installed strut."""
-    ends = jnp.einsum("ij,kej->kei", r_tool, EE_PROXIES) + p_tool  # (3, 2, 3)
+    ends = jnp.einsum("ij,kej->kei", r_tool, EE_PROXIES) + p_tool  # (n_proxies, 2, 3)
 
     def one(ob):
         return jax.vmap(lambda e: segment_distance(e[0], e[1], ob[0], ob[1]))(ends)
 
-    dist = jax.vmap(one)(obstacles)  # (n_obs, 3)
+    dist = jax.vmap(one)(obstacles)  # (n_obs, n_proxies)
     hit = dist < (EE_PROXY_RADIUS + STRUT_RADIUS)[None]
     return jnp.any(hit & obstacle_ok[:, None])
 
@@ -452,6 +457,7 @@ class GraspState(NamedTuple):
     peak_torque: jnp.ndarray
     robot_time: jnp.ndarray
     collided: jnp.ndarray
+    misalign_deg: jnp.ndarray  # (2,) strut-to-receptacle axis angle after the last move
 
 
 def grasp_init(ap: ApproachState) -> GraspState:
@@ -459,14 +465,24 @@ def grasp_init(ap: ApproachState) -> GraspState:
     return GraspState(slot=jnp.zeros((), jnp.int32), roll_offset=jnp.zeros(()), captured=jnp.zeros(2, bool),
                       done=ap.mode != 2, failure=ap.failure, capture_err=jnp.zeros((2, 3)),
                       n_assist=jnp.zeros((), jnp.int32), n_abort=jnp.zeros((), jnp.int32),
-                      peak_torque=jnp.zeros(()), robot_time=jnp.zeros(()), collided=jnp.zeros((), bool))
+                      peak_torque=jnp.zeros(()), robot_time=jnp.zeros(()), collided=jnp.zeros((), bool),
+                      misalign_deg=jnp.zeros(2))
 
 
-def grasp_command(cfg, plan, gs: GraspState):
-    """The commanded pose of the current slot, with the accumulated roll relief."""
+def grasp_command(cfg, plan, gs: GraspState, row=None):
+    """The commanded pose of the current slot, with the accumulated roll relief.
+
+    The relief rolls the wrist about the end that is still free (the fixed
+    receptacle's end): the captured end stays where the movable receptacle's arc
+    holds it, and the free end comes back level with its stored target.
+    """
     ps, rs, _ = plan
     k = jnp.minimum(gs.slot, GRASP_SLOTS - 1)
-    return ps[k], rs[k] @ rot_x(gs.roll_offset)
+    free = 0 if row is None else 1 - jnp.maximum(row.movable, 0)
+    end_local = SIDE_SIGN[free] * H * jnp.array([0.0, 1.0, 0.0])
+    end = ps[k] + rs[k] @ end_local
+    r = rs[k] @ rot_x(gs.roll_offset)
+    return end - r @ end_local, r
 
 
 def grasp_after_move(cfg, params, plan, row, gs: GraspState, sense, key):
@@ -513,9 +529,13 @@ def grasp_after_move(cfg, params, plan, row, gs: GraspState, sense, key):
     failure = jnp.where(abort & (failure == 0), int(Failure.ABORTED_BY_OPERATOR), failure)
     capture_err = jnp.where(closing[:, None], rel, gs.capture_err)
     # Roll relief with the wrist force-torque reading (paper §5.2).
-    relieve = (act == RELIEVE) & cfg.relieve_roll
-    # The sensor reads the load the twisted wrist spring carries: roll the wrist to unload it.
-    roll_offset = gs.roll_offset - jnp.where(relieve, sense["torque"][0] / params.ee_roll_stiffness, 0.0)
+    # The torque about X says how far the end-effector is twisted on the wrist
+    # (q = -tau / k, with the controller's nominal roll stiffness). Rolling the wrist
+    # about the free end by q / 2 moves the captured end by the twist and unloads it.
+    one_held = jnp.sum(gs.captured & row.has_rec) == 1
+    relieve = (act == RELIEVE) & cfg.relieve_roll & one_held
+    twist = -sense["torque"][0] / cfg.ee_roll_stiffness
+    roll_offset = gs.roll_offset + jnp.where(relieve, 0.5 * twist, 0.0)
     captured = gs.captured | capture
     last = gs.slot >= GRASP_SLOTS - 1
     all_captured = jnp.all(captured | ~row.has_rec)
@@ -532,4 +552,5 @@ def grasp_after_move(cfg, params, plan, row, gs: GraspState, sense, key):
         slot=gs.slot + 1, roll_offset=roll_offset, captured=captured, done=done, failure=failure,
         capture_err=capture_err, n_assist=gs.n_assist + jnp.sum(assisted), n_abort=gs.n_abort + abort,
         peak_torque=jnp.maximum(gs.peak_torque, jnp.where(gs.done, 0.0, jnp.abs(sense["torque"][0]))),
-        robot_time=gs.robot_time + step_time, collided=gs.collided | sense["collided"]), capture
+        robot_time=gs.robot_time + step_time, collided=gs.collided | sense["collided"],
+        misalign_deg=jnp.where(row.has_rec, mis, 0.0)), capture

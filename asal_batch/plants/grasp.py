@@ -61,7 +61,7 @@ def sense_from(qpos_free, xmat_ee, site_xpos, xmat_rec, sensordata, row, params,
 
 def _slot_controller(cfg, params, row, plan, gs, key):
     """Commanded and true pose of the next move."""
-    p_cmd, r_cmd = P.grasp_command(cfg, plan, gs)
+    p_cmd, r_cmd = P.grasp_command(cfg, plan, gs, row)
     p_true, r_true = P.robot_true_pose(params, p_cmd, r_cmd, key, cfg.robot_move_sigma)
     return p_cmd, r_cmd, p_true, r_true
 

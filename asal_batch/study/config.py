@@ -1,0 +1,396 @@
+"""Study files: read, validate and write back the TOML description of a run.
+
+A study file has two tables::
+
+    [study]
+    name = "paper_baseline"
+    description = "the laboratory as the paper describes it"
+    seed = 0
+    episodes = 100            # per install
+    installs = "all"          # or "1-8,20"
+    backend = "mjx"           # or "mujoco"
+    batch_size = 1024
+    script = ""               # optional assembly-script CSV, relative to this file
+
+    [config]                  # any EpisodeConfig field
+    lighting = "variable"
+
+Everything is checked by :func:`load_study` before anything is compiled or run, so
+that a typo costs a second, not the minute of JAX compilation (or the hour of a
+full study) it would cost to discover at the end. Every message names the file,
+the key, the bad value and what is allowed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import difflib
+import functools
+import json
+import os
+import re
+import tomllib
+import typing
+from pathlib import Path
+from typing import Any, Mapping
+
+from asal_batch.episode import EpisodeConfig
+
+#: Backends :func:`asal_batch.runner.run_episodes` accepts.
+BACKENDS = ("mjx", "mujoco")
+#: Largest batch: beyond it one jitted batch of MJX grasp states no longer fits a
+#: GPU's memory, and a typo such as 10240000 should fail here, not after compiling.
+MAX_BATCH_SIZE = 65536
+#: JAX folds the seed into a 32-bit PRNG key; larger seeds would wrap silently.
+MAX_SEED = 2**31 - 1
+#: The study name becomes a directory (``results/<name>``): no separators or spaces.
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+
+#: ``[study]`` keys: their TOML types and defaults (``name`` defaults to the file stem).
+STUDY_DEFAULTS: dict[str, Any] = {
+    "name": None,
+    "description": "",
+    "seed": 0,
+    "episodes": 100,
+    "installs": "all",
+    "backend": "mjx",
+    "batch_size": 1024,
+    "script": "",
+}
+#: Keys the ``asal-batch run`` options may override, with the option that does it.
+OVERRIDE_FLAGS = {
+    "episodes": "--episodes",
+    "installs": "--installs",
+    "backend": "--backend",
+    "seed": "--seed",
+    "batch_size": "--batch-size",
+}
+TABLES = ("study", "config")
+
+
+class StudyError(ValueError):
+    """A study file (or a command-line override) that cannot be run, and why."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Study:
+    """A validated study: what to run, fully resolved.
+
+    Attributes:
+        name: Study name; also the default results directory ``results/<name>``.
+        description: Free text for the reader of the results.
+        seed: Study seed; with the episode index it fixes every random draw.
+        episodes: Episodes per install.
+        installs: The installs spec (``"all"``, ``"1-8,20"``), already checked
+            against the plan.
+        backend: ``"mjx"`` or ``"mujoco"``.
+        batch_size: Episodes per jitted batch.
+        script: Absolute path of the assembly script, or ``None`` for the packaged one.
+        config: The configuration of the laboratory.
+        path: The study file this was read from.
+        overrides: ``(key, value)`` pairs that came from the command line rather
+            than the file, in :data:`OVERRIDE_FLAGS` order (kept for the record
+            written beside the results).
+    """
+
+    name: str
+    description: str
+    seed: int
+    episodes: int
+    installs: str
+    backend: str
+    batch_size: int
+    script: Path | None
+    config: EpisodeConfig
+    path: Path
+    overrides: tuple[tuple[str, Any], ...] = ()
+
+    def plan(self):
+        """The resolved assembly plan of this study (cached; see :func:`resolve_plan`)."""
+        return resolve_plan(self.script, self.config.gravity_scale)
+
+    def install_numbers(self, plan=None) -> list[int]:
+        """The install numbers the study runs, in spec order.
+
+        Args:
+            plan: The study's plan, when the caller already holds it.
+        """
+        plan = plan if plan is not None else self.plan()
+        return [ins.number for ins in plan.select(self.installs)]
+
+    def to_toml(self) -> str:
+        """The study as a TOML file that loads back to the same study.
+
+        Every ``[config]`` key is written, defaults included, so the file records
+        the laboratory the results came from even if a default changes later;
+        the script is written as an absolute path because the copy lives elsewhere.
+        """
+        lines = [
+            f"# Resolved study: {self.path}",
+            "# with the command-line overrides applied and every [config] key written out.",
+            f"# Written by asal-batch on {_dt.datetime.now().astimezone().isoformat(timespec='seconds')}.",
+            "",
+            "[study]",
+        ]
+        given = dict(self.overrides)
+        values = {"name": self.name, "description": self.description, "seed": self.seed,
+                  "episodes": self.episodes, "installs": self.installs, "backend": self.backend,
+                  "batch_size": self.batch_size, "script": "" if self.script is None else str(self.script)}
+        for key, value in values.items():
+            note = f"  # {OVERRIDE_FLAGS[key]} on the command line" if key in given else ""
+            lines.append(f"{key} = {toml_value(value)}{note}")
+        lines += ["", "[config]"]
+        for f in dataclasses.fields(EpisodeConfig):
+            lines.append(f"{f.name} = {toml_value(getattr(self.config, f.name))}")
+        return "\n".join(lines) + "\n"
+
+
+def toml_value(value: Any) -> str:
+    """A scalar as a TOML literal (``true``, ``2``, ``0.00025``, ``"12mm"``).
+
+    ``repr`` of a float is the shortest text that reads back to the same float, and
+    is valid TOML (``1e-06``, ``inf``, ``nan`` included); JSON string escapes are a
+    subset of TOML's basic-string escapes.
+    """
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value, ensure_ascii=False)
+    raise TypeError(f"no TOML literal for {value!r}")
+
+
+def _suggest(key: str, allowed) -> str:
+    close = difflib.get_close_matches(key, list(allowed), n=1, cutoff=0.6)
+    return f"; did you mean {close[0]!r}?" if close else ""
+
+
+def _join(*parts: str) -> str:
+    # Message pieces after the first are clauses: "a; b; c", skipping empty ones.
+    return "; ".join(p.lstrip("; ") for p in parts if p)
+
+
+#: What a TOML value of each Python type looks like, for the type-error messages.
+_TYPE_WORDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string in quotes"}
+
+
+def _type_ok(value: Any, want: type) -> bool:
+    # bool is an int in Python but never a sensible count or length in a study file.
+    if want is bool:
+        return isinstance(value, bool)
+    if isinstance(value, bool):
+        return False
+    if want is float:
+        return isinstance(value, (int, float))
+    return isinstance(value, want)
+
+
+def _config_types() -> dict[str, type]:
+    # The annotations are strings (``from __future__ import annotations``); resolve them.
+    hints = typing.get_type_hints(EpisodeConfig)
+    return {f.name: hints.get(f.name, object) for f in dataclasses.fields(EpisodeConfig)}
+
+
+def _config_defaults() -> dict[str, Any]:
+    return {f.name: f.default for f in dataclasses.fields(EpisodeConfig)}
+
+
+@functools.lru_cache(maxsize=4)
+def _resolve_plan_cached(script: str | None, mtime_ns: int, gravity_scale: float):
+    from asal_batch.truss.script import load_plan
+
+    return load_plan(script, gravity_scale=gravity_scale)
+
+
+def resolve_plan(script: str | os.PathLike | None, gravity_scale: float = 1.0):
+    """The assembly plan of a study, resolved once per (script, gravity) per process.
+
+    Resolving runs the frame model at all 102 install steps (about a second);
+    :func:`load_study` needs the plan to check the installs spec and the run needs
+    it again, so it is cached. The script's modification time is part of the key,
+    so an edited script is resolved afresh.
+
+    Args:
+        script: Assembly-script CSV, or ``None`` for the packaged one.
+        gravity_scale: Decides the scenario of each install (0 = orbit).
+    """
+    path = None if script is None else str(script)
+    mtime = os.stat(path).st_mtime_ns if path is not None else 0
+    return _resolve_plan_cached(path, mtime, float(gravity_scale))
+
+
+def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = None) -> Study:
+    """Read and validate a study file.
+
+    Args:
+        path: The TOML study file.
+        overrides: Values that replace the file's ``[study]`` values (the
+            ``asal-batch run`` options): keys of :data:`OVERRIDE_FLAGS`; ``None``
+            values are ignored. They are checked like the file's own values, and
+            messages about them name the option.
+
+    Returns:
+        The validated :class:`Study`.
+
+    Raises:
+        StudyError: For a missing or unreadable file, a TOML syntax error (with the
+            line), an unknown table or key (with the closest valid key), a value of
+            the wrong type or out of range, an installs spec the plan does not
+            have, a bad assembly script, or a configuration that
+            :class:`~asal_batch.episode.EpisodeConfig` rejects (its message,
+            prefixed ``[config]``).
+    """
+    path = Path(path)
+    where = str(path)
+    try:
+        with open(path, "rb") as fh:
+            raw = tomllib.load(fh)
+    except FileNotFoundError:
+        raise StudyError(f"study file {where} does not exist") from None
+    except IsADirectoryError:
+        raise StudyError(f"study file {where} is a directory, not a TOML file") from None
+    except OSError as exc:
+        raise StudyError(f"cannot read study file {where}: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        # The decoder's message ends with "(at line N, column M)".
+        raise StudyError(f"{where}: invalid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise StudyError(f"{where}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
+
+    def fail(msg: str):
+        raise StudyError(f"{where}: {msg}")
+
+    cfg_types = _config_types()
+    for table, value in raw.items():
+        if table in TABLES and isinstance(value, dict):
+            continue
+        if table in TABLES:
+            fail(f"{table} = {value!r} must be a table: write [{table}] on its own line above its keys")
+        # A key written above the first table header lands at the top level.
+        if table in STUDY_DEFAULTS:
+            fail(f"key {table!r} is outside any table; put it under [study]")
+        if table in cfg_types:
+            fail(f"key {table!r} is outside any table; put it under [config]")
+        fail(_join(f"unknown table [{table}]", _suggest(table, TABLES), "the tables are [study] and [config]"))
+
+    study_raw = dict(raw.get("study", {}))
+    config_raw = dict(raw.get("config", {}))
+    for key in study_raw:
+        if key not in STUDY_DEFAULTS:
+            hint = _suggest(key, STUDY_DEFAULTS)
+            if not hint and key in cfg_types:
+                hint = f"; {key!r} is an EpisodeConfig field: put it under [config]"
+            fail(_join(f"unknown key [study] {key}", hint, f"allowed keys: {', '.join(STUDY_DEFAULTS)}"))
+    for key in config_raw:
+        if key not in cfg_types:
+            hint = _suggest(key, cfg_types)
+            if not hint and key in STUDY_DEFAULTS:
+                hint = f"; {key!r} belongs under [study]"
+            fail(_join(f"unknown key [config] {key}: not an EpisodeConfig field", hint,
+                       "studies/README.md lists them all"))
+
+    # Merge the overrides; remember which values came from where for the messages.
+    given: dict[str, Any] = {}
+    for key, value in (overrides or {}).items():
+        if key not in OVERRIDE_FLAGS:
+            raise StudyError(f"{key!r} cannot be overridden; overridable: {', '.join(OVERRIDE_FLAGS)}")
+        if value is not None:
+            given[key] = value
+    values = {**STUDY_DEFAULTS, "name": path.stem, **study_raw, **given}
+
+    def label(key: str) -> str:
+        return OVERRIDE_FLAGS[key] if key in given else f"[study] {key} ="
+
+    def bad(key: str, why: str):
+        # An override's message does not start with the file name: the file is fine.
+        msg = f"{label(key)} {values[key]!r} {why}"
+        raise StudyError(msg if key in given else f"{where}: {msg}")
+
+    # Types first, so the range checks below can compare numbers.
+    study_types = {"name": str, "description": str, "seed": int, "episodes": int, "installs": (str, int, list),
+                   "backend": str, "batch_size": int, "script": str}
+    for key, want in study_types.items():
+        v = values[key]
+        if key == "installs":
+            if isinstance(v, bool) or not isinstance(v, want) or (
+                    isinstance(v, list) and not all(isinstance(n, int) and not isinstance(n, bool) for n in v)):
+                bad(key, 'must be a string such as "all" or "1-8,20" (or a list of install numbers)')
+            continue
+        if not _type_ok(v, want):
+            bad(key, f"must be {_TYPE_WORDS[want]}")
+
+    if not NAME_PATTERN.fullmatch(values["name"]):
+        bad("name", "must be a non-empty name of letters, digits, '_', '-' or '.' (it names the results "
+                    "directory), starting with a letter or digit")
+    if values["episodes"] < 1:
+        bad("episodes", "must be at least 1 (episodes per install)")
+    if not 1 <= values["batch_size"] <= MAX_BATCH_SIZE:
+        bad("batch_size", f"must be from 1 to {MAX_BATCH_SIZE}")
+    if not 0 <= values["seed"] <= MAX_SEED:
+        bad("seed", f"must be from 0 to {MAX_SEED} (2**31 - 1)")
+    if values["backend"] not in BACKENDS:
+        bad("backend", f"is not a backend; choose one of {', '.join(repr(b) for b in BACKENDS)}")
+
+    # [config]: the types here (EpisodeConfig's own checks assume numbers are numbers
+    # and would call relieve_roll = "yes" "not a finite number"), the ranges there.
+    cfg_values: dict[str, Any] = {}
+    for key, v in config_raw.items():
+        want = cfg_types[key]
+        if want in _TYPE_WORDS and not _type_ok(v, want):
+            default = _config_defaults()[key]
+            fail(f"[config] {key} = {v!r} must be {_TYPE_WORDS[want]} (default: {key} = {toml_value(default)})")
+        # TOML "speed = 1" is an integer; keep float fields floats, as their defaults are.
+        cfg_values[key] = float(v) if want is float else v
+    try:
+        config = EpisodeConfig(**cfg_values)
+    except (ValueError, TypeError) as exc:
+        fail(f"[config] {exc}")
+
+    script = None
+    if values["script"].strip():
+        script = (path.parent / values["script"]).resolve()
+        if not script.is_file():
+            bad("script", f"is not a file (read relative to the study file: {script})")
+
+    try:
+        plan = resolve_plan(script, config.gravity_scale)
+    except ValueError as exc:  # ScriptError: the message names the install and the reason
+        fail(f"[study] script: {exc}")
+
+    spec = values["installs"]
+    if isinstance(spec, list):
+        spec = ",".join(str(n) for n in spec)
+    spec = str(spec).strip() or "all"
+    try:
+        if not plan.select(spec):
+            raise ValueError("it selects no install")
+    except ValueError as exc:
+        bad("installs", f"does not name installs of the plan: {exc}")
+
+    return Study(
+        name=values["name"], description=values["description"], seed=values["seed"],
+        episodes=values["episodes"], installs=spec, backend=values["backend"],
+        batch_size=values["batch_size"], script=script, config=config, path=path,
+        overrides=tuple((k, given[k]) for k in OVERRIDE_FLAGS if k in given))
+
+
+def config_field_docs() -> list[tuple[str, str, str]]:
+    """``(name, TOML default, comment)`` of every EpisodeConfig field, from episode.py.
+
+    The comment is the one after the field in the source, where every default
+    cites its paper section or says it is a choice; ``studies/README.md`` is kept
+    in step with this list (``tests/test_study.py`` checks it).
+    """
+    import inspect
+
+    import asal_batch.episode as episode
+
+    src = inspect.getsource(episode.EpisodeConfig)
+    comments = {}
+    for line in src.splitlines():
+        m = re.match(r"\s+(\w+): [\w\[\], |]+ = .*?#\s*(.*)$", line)
+        if m:
+            comments[m.group(1)] = m.group(2).strip()
+    return [(f.name, toml_value(f.default), comments.get(f.name, "")) for f in dataclasses.fields(EpisodeConfig)]
