@@ -229,13 +229,14 @@ def _write_results(out: str, files: dict[str, Callable[[str], None]]) -> list[st
     Returns:
         The paths written.
     """
-    import tempfile
+    import uuid
 
     temps = {}
     try:
         for name, write in files.items():
-            fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{name}.", suffix=".tmp")
-            os.close(fd)
+            # A fresh name the writer creates itself (unlike mkstemp's 0600 file), so
+            # the results get the user's usual permissions.
+            tmp = os.path.join(out, f".{name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
             temps[name] = tmp
             write(tmp)
         paths = []
@@ -259,7 +260,8 @@ def _summary_markdown(study, n_episodes: int, wall_s: float, text: str) -> str:
         f"- study file: `{study.path}` (resolved copy: `study.toml`)",
         f"- command-line overrides: {given}",
         f"- installs: {study.installs}; episodes per install: {study.episodes}; total: {n_episodes}",
-        f"- seed {study.seed}; backend {study.backend}; batch size {study.batch_size}",
+        f"- seed {study.seed}; backend {study.backend}; batch size {study.batch_size} "
+        f"(at most the run's {n_episodes} episodes)",
         f"- assembly script: {study.script or 'packaged default'}",
         f"- wall time: {wall_s:.1f} s",
         "",
@@ -281,14 +283,16 @@ def _run_run(args: argparse.Namespace) -> int:
     state = {"out": None, "created": False, "done": 0, "total": None}
     try:
         return _run_study(args, state)
-    except KeyboardInterrupt:
+    except BaseException as exc:
         # Nothing partial is kept (resuming a run is later work): remove the
-        # directory this run made if it is still empty.
+        # directory this run made if it is still empty, whatever stopped the run.
         if state["created"]:
             try:
                 os.rmdir(state["out"])
             except OSError:
                 pass
+        if not isinstance(exc, KeyboardInterrupt):
+            raise
         where = (f"after {state['done']} of {state['total']} episodes" if state["total"] is not None
                  else "before the run started")
         print(f"{PROG}: interrupted {where}; nothing was written", file=sys.stderr)
@@ -309,13 +313,22 @@ def _run_study(args: argparse.Namespace, state: dict) -> int:
     state["out"] = out
     state["created"] = _check_out_dir(out)
 
+    import contextlib
+
     import tqdm
 
-    from asal_batch.runner import Runner, run_episodes
+    # MJX prints "Failed to import warp" to stdout when it is imported without the
+    # optional warp package; stdout is for the summary (``run x.toml > summary.txt``).
+    with contextlib.redirect_stdout(sys.stderr):
+        from asal_batch.runner import Runner, run_episodes
     from asal_batch.study.summary import summarize
 
+    # A batch larger than the run would only simulate padding (a 4-episode trial of a
+    # study with batch_size 1024 would run 1024); episode draws do not depend on it.
+    batch = min(study.batch_size, n_total)
+    used = f" ({batch} used)" if batch < study.batch_size else ""
     print(f"{study.name}: {n_total} episodes ({len(installs)} installs x {study.episodes}), "
-          f"backend {study.backend}, batch {study.batch_size}, seed {study.seed} -> {out}", file=sys.stderr)
+          f"backend {study.backend}, batch {study.batch_size}{used}, seed {study.seed} -> {out}", file=sys.stderr)
     state["total"] = n_total
     # disable=None: the bar shows on a terminal and stays out of logs and pipes.
     bar = tqdm.tqdm(total=n_total, desc=study.name, unit="ep", file=sys.stderr, disable=None,
@@ -328,7 +341,7 @@ def _run_study(args: argparse.Namespace, state: dict) -> int:
     t0 = time.perf_counter()
     try:
         df = run_episodes(plan, study.config, installs, study.episodes, seed=study.seed, point=0,
-                          backend=study.backend, batch_size=study.batch_size, progress=progress,
+                          backend=study.backend, batch_size=batch, progress=progress,
                           runner=Runner(plan))
     finally:
         bar.close()

@@ -52,7 +52,7 @@ class EpisodeConfig:
     base_position_sigma: float = 2.0e-3  # choice: rotary/linear motion base positioning, per axis
     vibration_sigma: float = 0.1e-3  # choice: structure jitter at each image (paper §1.1 "random vibrations")
     # --- targets ---------------------------------------------------------------
-    dot_position_sigma_in: float = 0.005  # choice: screen-printed dot placement error, per dot and axis
+    dot_position_sigma_in: float = 0.01  # choice: dot placement on the hand-laid tape, per dot and axis (paper §3)
     mask_shift_sigma_in: float = 0.0  # paper §7/fig. 23: rolled-back mask no longer shifts; 0.03 for laminated
     target_pattern: str = "paper"  # "paper": opposite-side targets also match (§7); "keyed": our key dot tells them apart
     # --- lighting and camera ------------------------------------------------------
@@ -60,7 +60,7 @@ class EpisodeConfig:
     fixed_intensity: float = 1.0  # paper §7: the level that suits 12 in
     shadow_scale: float = 1.0  # paper §3: off-axis lighting shadows (1 = noise-model default)
     lens: str = C.DEFAULT_LENS  # paper §3: 12 mm chosen; "6mm" fits too
-    camera_mount_sigma: float = 0.25e-3  # choice: calibrated camera mounting, per axis
+    camera_mount_sigma: float = 1.0e-3  # choice: hand-eye calibration of the 1996 cameras, ~0.04 in per axis
     camera_mount_rot_sigma_deg: float = 0.05  # choice
     # --- robot ---------------------------------------------------------------------
     robot_bias_sigma: float = 0.25 * IN  # choice: absolute positioning error of the arm (paper §1.3), per axis
@@ -93,6 +93,7 @@ class EpisodeConfig:
     finger_time: float = 2.0  # s per finger close or open
     relieve_time: float = 3.0  # s per force-torque relief
     operator_time: float = 60.0  # s per operator intervention
+    vap_return_time: float = 30.0  # s to release, back out to the VAP after an abort
     tracking_blur: float = 1.5  # noise multiplier of images taken while moving
 
     def __post_init__(self):
@@ -101,6 +102,44 @@ class EpisodeConfig:
     def replace(self, **changes) -> "EpisodeConfig":
         """A copy with some fields changed (validated)."""
         return dataclasses.replace(self, **changes)
+
+    def knobs(self) -> "Knobs":
+        """The configuration as traced arrays, so that every study point runs through
+        the same compiled functions (one compile per batch shape, not per point)."""
+        values = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool):
+                values[f.name] = jnp.asarray(v)
+            elif isinstance(v, (int, float)):
+                values[f.name] = jnp.asarray(v, jnp.float32)
+        values["variable_lighting"] = jnp.asarray(self.lighting == "variable")
+        values["pattern_paper"] = jnp.asarray(self.target_pattern == "paper")
+        values["tracking"] = jnp.asarray(self.approach == "tracking")
+        values["f_px"] = jnp.asarray(C.focal_px(self.lens), jnp.float32)
+        return Knobs(values)
+
+
+@jax.tree_util.register_pytree_node_class
+class Knobs:
+    """An :class:`EpisodeConfig` as a pytree of arrays, read by attribute like the config."""
+
+    def __init__(self, values: dict):
+        self.__dict__["_v"] = dict(values)
+
+    def __getattr__(self, name):
+        try:
+            return self.__dict__["_v"][name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+    def tree_flatten(self):
+        keys = tuple(sorted(self._v))
+        return [self._v[k] for k in keys], keys
+
+    @classmethod
+    def tree_unflatten(cls, keys, leaves):
+        return cls(dict(zip(keys, leaves)))
 
 
 def _check_config(cfg: EpisodeConfig) -> None:

@@ -28,22 +28,23 @@ from asal_batch.sensing.noise import NoiseModelParams
 IN = C.INCH
 
 
-@functools.lru_cache(maxsize=8)
-def _compiled(cfg: EpisodeConfig, nparams_key, backend: str):
-    nparams = NoiseModelParams.from_dict(dict(nparams_key)) if nparams_key else NoiseModelParams()
+@functools.lru_cache(maxsize=1)
+def _compiled():
+    """The jitted batch functions. Configuration and camera-model parameters are
+    traced arguments, so they compile once per batch shape for every study point."""
 
-    def approach_batch(table, params):
+    def approach_batch(table, knobs, nparams, params):
         def one(p):
             row = jax.tree.map(lambda x: x[p.install], table)
-            return P.approach(cfg, nparams, row, p)
+            return P.approach(knobs, nparams, row, p)
         return jax.vmap(one)(params)
 
-    sample = jax.jit(lambda table, seed, point, inst, eps: sample_batch(cfg, table, seed, point, inst, eps),
-                     static_argnums=())
     return {
-        "sample": sample,
+        "sample": jax.jit(lambda table, knobs, seed, point, inst, eps:
+                          sample_batch(knobs, table, seed, point, inst, eps)),
         "approach": jax.jit(approach_batch),
-        "grasp_mjx": jax.jit(lambda table, params, ap, fields: G.run_grasp_mjx(cfg, table, params, ap, fields)),
+        "grasp_mjx": jax.jit(lambda table, knobs, params, ap, fields:
+                             G.run_grasp_mjx(knobs, table, params, ap, fields)),
     }
 
 
@@ -77,19 +78,43 @@ class Runner:
         """
         if backend not in ("mjx", "mujoco"):
             raise ValueError(f"backend {backend!r} is not one of 'mjx', 'mujoco'")
-        key = tuple(sorted(self.noise_params.to_dict().items()))
-        fns = _compiled(cfg, key, backend)
+        fns = _compiled()
+        knobs = cfg.knobs()
         installs = np.asarray(installs, np.int32)
         episodes = np.asarray(episodes, np.int32)
-        params = fns["sample"](self.table, seed, point, installs, episodes)
-        ap = fns["approach"](self.table, params)
+        params = fns["sample"](self.table, knobs, seed, point, installs, episodes)
+        ap = fns["approach"](self.table, knobs, self.noise_params, params)
         fields = bm.episode_fields(self.table_np, installs, np.asarray(params.groove_offset),
                                    np.asarray(params.ee_roll_stiffness))
-        if backend == "mjx":
-            gs = fns["grasp_mjx"](self.table, params, ap, {k: jnp.asarray(v) for k, v in fields.items()})
-        else:
-            gs = G.run_grasp_native(cfg, self.table, params, ap, fields)
-        return outcome_frame(self.table_np, params, ap, gs, seed, point)
+        jfields = {k: jnp.asarray(v) for k, v in fields.items()}
+
+        def attempt(p):
+            a = fns["approach"](self.table, knobs, self.noise_params, p)
+            if backend == "mjx":
+                g = fns["grasp_mjx"](self.table, knobs, p, a, jfields)
+            else:
+                g = G.run_grasp_native(knobs, self.table, p, a, fields)
+            return outcome_frame(self.table_np, p, a, g, seed, point)
+
+        df = attempt(params)
+        df["attempts"] = 1
+        # Paper §6: after an abort the system releases, returns to the VAP and the
+        # operator may re-initiate vision guidance. Same episode, fresh sensor noise.
+        for k in range(1, int(cfg.max_attempts) if cfg.operator_retry else 1):
+            again = (df.failure == "aborted_by_operator").values
+            if not again.any():
+                break
+            retry = params._replace(key=jax.vmap(lambda kk: jax.random.fold_in(kk, 1000 + k))(params.key))
+            df2 = attempt(retry)
+            carry = ["interventions_confirm", "interventions_manual_id", "interventions_assist",
+                     "interventions_abort", "search_steps", "approach_steps", "robot_time_s"]
+            back = cfg.vap_return_time
+            for c in carry:
+                df2[c] = df2[c] + df[c] + (back if c == "robot_time_s" else 0)
+            df2["attempts"] = df["attempts"] + 1
+            for c in df.columns:
+                df.loc[again, c] = df2.loc[again, c]
+        return df
 
 
 def outcome_frame(table, params, ap, gs, seed, point) -> pd.DataFrame:

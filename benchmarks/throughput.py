@@ -287,7 +287,8 @@ def main(argv=None) -> int:
         "physics fields, grasp with physics, outcome DataFrame).",
         f"native episodes/s: mean of {args.native_repeats} call(s) of {N} episodes after a first call "
         f"of {native_first_s:.1f} s (per-shape jit of the JAX parts of the native path).",
-        "ratio = MJX episodes/s / native episodes/s.",
+        "ratio = MJX episodes/s / native episodes/s. Native calls carry a fixed per-call cost, so the "
+        "native rate (and the ratio) depends on --native-episodes: compare ratios at the same value.",
     ]
     if args.xla_devices is not None:
         notes.append(f"--xla-devices {args.xla_devices}: jax sees {len(machine['jax_devices'])} device(s); "

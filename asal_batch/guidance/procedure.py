@@ -33,8 +33,13 @@ SIDE_SIGN = jnp.array([1.0, -1.0])  # left end at +Y, right end at -Y
 CAM_POS = np.array([[-C.CAMERA_SETBACK_IN * IN, s * C.CAMERA_Y, C.CAMERA_HEIGHT_IN * IN] for s in (1.0, -1.0)])
 CAM_ROT = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # columns: right=-Y, down=-Z, fwd=+X
 #: Approach ticks available (VAP, incremental steps, images at E, search) and grasp slots.
-APPROACH_TICKS = 40
+APPROACH_TICKS = 48
 GRASP_SLOTS = 9
+#: Range closed per image in the tracking approach [in]. choice: images at video
+#: rate while the robot moves; 0.5 in keeps the tick budget.
+TRACKING_STEP_IN = 0.5
+#: Error of the operator's graphic overlay on the digitised image, per axis [in]. choice.
+OPERATOR_OVERLAY_SIGMA_IN = 0.05
 
 
 class Failure(enum.IntEnum):
@@ -190,13 +195,20 @@ class ApproachState(NamedTuple):
     collided: jnp.ndarray
 
 
-def _search_table(cfg):
-    """(roll, yaw) [rad] of each search step (paper §7): roll +1..+3, -1..-3 deg at
-    yaw 0, then yaw outward one step and repeat, until the yaw limit."""
-    rolls = np.arange(cfg.search_roll_step_deg, cfg.search_roll_limit_deg + 1e-9, cfg.search_roll_step_deg)
-    yaws = np.arange(0.0, cfg.search_yaw_limit_deg + 1e-9, cfg.search_yaw_step_deg)
-    steps = [(r, y) for y in yaws for r in [*rolls, *(-rolls)]]
-    return np.radians(np.array(steps))
+def search_step(cfg, k):
+    """(roll, yaw) [rad] of search step ``k`` and the number of steps (paper §7):
+    roll +1..+3, then -1..-3 deg at yaw 0; yaw outward one step and repeat, until
+    the yaw limit. Computed from traced limits, so sweeping them does not recompile."""
+    n_roll = jnp.maximum(jnp.floor(cfg.search_roll_limit_deg / cfg.search_roll_step_deg + 1e-6), 1.0)
+    n_yaw = jnp.floor(cfg.search_yaw_limit_deg / cfg.search_yaw_step_deg + 1e-6) + 1.0
+    per_level = 2.0 * n_roll
+    kf = k.astype(jnp.float32)
+    level = jnp.floor(kf / per_level)
+    idx = kf - level * per_level
+    sign = jnp.where(idx < n_roll, 1.0, -1.0)
+    roll = (jnp.mod(idx, n_roll) + 1.0) * cfg.search_roll_step_deg * sign
+    yaw = level * cfg.search_yaw_step_deg
+    return jnp.radians(roll), jnp.radians(yaw), (n_yaw * per_level).astype(jnp.int32)
 
 
 def _image_side(cfg, nparams, intr, params, row, key, p_true, r_true, side, intensity):
@@ -209,7 +221,7 @@ def _image_side(cfg, nparams, intr, params, row, key, p_true, r_true, side, inte
     cands = noise_model.TargetView(
         centre=jnp.stack([own_c, opp_c]), u=jnp.stack([tgt[1], opp[1]]),
         v=jnp.stack([tgt[2], opp[2]]), normal=jnp.stack([tgt[3], opp[3]]))
-    pattern_ok = jnp.array([True, cfg.target_pattern == "paper"]) & jnp.array([True, row.opposite_ok[side]])
+    pattern_ok = jnp.stack([jnp.asarray(True), cfg.pattern_paper & row.opposite_ok[side]])
     cpos, crot = camera_true(params, p_true, r_true, side)
     fab = jnp.stack([params.fab_bias[side], params.fab_bias[side]])
     sel = noise_model.select_target(nparams, key, cpos, crot, cands, pattern_ok, intensity, intr, p_true,
@@ -225,16 +237,16 @@ def approach(cfg, nparams, row, params):
     Returns:
         The final :class:`ApproachState`.
     """
-    intr = cam_model.intrinsics(cfg.lens)
-    table = jnp.asarray(_search_table(cfg))
-    n_search = table.shape[0]
+    base_intr = cam_model.intrinsics(C.DEFAULT_LENS)
+    intr = base_intr._replace(f_px=cfg.f_px)
+    _, _, n_search = search_step(cfg, jnp.zeros((), jnp.int32))
     vap = row.vap
     pitch0 = aim(C.VAP_RANGE_IN * IN)
     r_base0 = vap[:3, :3] @ pitch_up(-pitch0)
-    tracking = cfg.approach == "tracking"
-    step = (0.5 if tracking else cfg.approach_step_in) * IN
-    blur = cfg.tracking_blur if tracking else 1.0
-    image_time = 0.0 if tracking else cfg.image_time
+    # Tracking (paper §9): images processed while moving, in small steps, blurred.
+    step = jnp.where(cfg.tracking, TRACKING_STEP_IN, cfg.approach_step_in) * IN
+    blur = jnp.where(cfg.tracking, cfg.tracking_blur, 1.0)
+    image_time = jnp.where(cfg.tracking, 0.0, cfg.image_time)
     e_range = C.POSE_E_RANGE_IN * IN
     depth = C.APPROACH_DEPTH_IN * IN
     offset_gt = row.groove - row.target[:, 0]  # target -> groove, nominal rigid offset
@@ -250,7 +262,7 @@ def approach(cfg, nparams, row, params):
         at_vap = st.tick == 0
         p_true = p_true + jnp.where(at_vap, params.vap_error[:3], 0.0)
         r_true = jnp.where(at_vap, rotvec(params.vap_error[3:]) @ r_true, r_true)
-        intensity = jnp.where(cfg.lighting == "variable", noise_model.variable_intensity(st.range_m),
+        intensity = jnp.where(cfg.variable_lighting, noise_model.variable_intensity(st.range_m),
                               cfg.fixed_intensity) * params.intensity_scale
         sels, owns = jax.vmap(lambda s, k: _image_side(cfg, blurred, intr, params, row, k, p_true, r_true, s,
                                                        intensity))(jnp.arange(2), jax.random.split(k_img, 2))
@@ -288,15 +300,23 @@ def approach(cfg, nparams, row, params):
         # --- nothing located: remote manual mode, operator overlay on the image (§6) ----
         none = active & (n_have == 0) & ~searching
         overlay_ok = owns.in_view & row.has_rec
-        manual = none | caught
-        truth = row.groove + params.groove_offset
-        op_sigma = 0.05 * IN
-        manual_est = truth + op_sigma * jax.random.normal(k_op, (2, 3))
-        est = jnp.where((manual & overlay_ok)[:, None], manual_est, est)
-        have = jnp.where(manual, have | overlay_ok, have)
-        wrong = jnp.where(manual & overlay_ok, False, wrong)
+        # At pose E the targets are processed a final time and stored (paper §5.1): a
+        # target not identified in that image is placed by the operator's overlay.
+        at_e = active & ~searching & (st.range_m <= e_range + 1e-6)
+        stale = at_e & row.has_rec & ~found
+        manual = none | caught | stale
+        # The overlay is placed on the camera image: a measurement in the camera frame
+        # like the pose estimator's, converted the same way (paper §6).
+        op_cam = owns.true_position + OPERATOR_OVERLAY_SIGMA_IN * IN * jax.random.normal(k_op, (2, 3))
+        op_tool = jnp.einsum("ij,sj->si", jnp.asarray(CAM_ROT), op_cam) + jnp.asarray(CAM_POS)
+        manual_est = st.p_cmd + op_tool @ r_cmd.T + offset_gt
+        placed = (manual & overlay_ok & (row.has_rec & (~found | caught)))
+        est = jnp.where(placed[:, None], manual_est, est)
+        have = jnp.where(stale, placed, have)
+        have = jnp.where(manual & ~stale, have | overlay_ok, have)
+        wrong = jnp.where(placed, False, wrong)
         n_have = jnp.sum(have & row.has_rec)
-        fail_nf = manual & (n_have == 0)
+        fail_nf = (jnp.any(manual) & (n_have == 0)) | jnp.any(stale & ~placed)
         # --- search for a missing second target (paper §7) ----------------------------
         start_search = active & ~searching & two & (n_have == 1)
         missing = jnp.argmin(have.astype(jnp.int32))
@@ -324,7 +344,8 @@ def approach(cfg, nparams, row, params):
         # Search pose k: roll (about X) and yaw outward (about Z) about the located end.
         k = jnp.minimum(st.search_k, n_search - 1)
         s_loc = 1 - st.search_side
-        roll_k, yaw_k = table[k, 0], table[k, 1] * SIDE_SIGN[st.search_side]
+        roll_k, yaw_k, _ = search_step(cfg, k)
+        yaw_k = yaw_k * SIDE_SIGN[st.search_side]
         end_loc = st.p_cmd + st.r_base[:, 1] * SIDE_SIGN[s_loc] * H
         rs = st.r_base @ rot_z(yaw_k) @ rot_x(roll_k)
         p_search = end_loc + rs @ (-SIDE_SIGN[s_loc] * H * jnp.array([0.0, 1.0, 0.0]))
@@ -346,7 +367,7 @@ def approach(cfg, nparams, row, params):
         dist = jnp.linalg.norm(p_cmd - st.p_cmd)
         hit = collides(p_true, r_true, row.obstacles, row.obstacle_ok) & active
         robot_time = st.robot_time + jnp.where(active, image_time, 0.0) + jnp.where(moved, dist / cfg.speed, 0.0) \
-            + cfg.operator_time * (confirm.astype(jnp.float32) + jnp.any(manual).astype(jnp.float32))
+            + cfg.operator_time * (confirm.astype(jnp.float32) + jnp.any(placed).astype(jnp.float32))
         return st._replace(
             p_cmd=p_cmd, r_base=r_base, range_m=range_m, mode=mode, est=est, have=have, wrong=wrong,
             search_side=jnp.where(start_search, missing, st.search_side),
@@ -355,7 +376,7 @@ def approach(cfg, nparams, row, params):
             approach_steps=st.approach_steps + advance.astype(jnp.int32),
             search_steps=st.search_steps + (searching & ~search_done).astype(jnp.int32),
             n_confirm=st.n_confirm + confirm.astype(jnp.int32),
-            n_manual_id=st.n_manual_id + jnp.any(manual & overlay_ok).astype(jnp.int32),
+            n_manual_id=st.n_manual_id + jnp.sum(placed).astype(jnp.int32),
             robot_time=robot_time, needed_search=st.needed_search | start_search,
             collided=st.collided | hit), None
 

@@ -164,12 +164,12 @@ def toml_value(value: Any) -> str:
 
 def _suggest(key: str, allowed) -> str:
     close = difflib.get_close_matches(key, list(allowed), n=1, cutoff=0.6)
-    return f"; did you mean {close[0]!r}?" if close else ""
+    return f"did you mean {close[0]!r}?" if close else ""
 
 
-def _join(*parts: str) -> str:
-    # Message pieces after the first are clauses: "a; b; c", skipping empty ones.
-    return "; ".join(p.lstrip("; ") for p in parts if p)
+def _unknown(what: str, hint: str, rest: str) -> str:
+    # "unknown key [study] episods (did you mean 'episodes'?); allowed keys: ..."
+    return f"{what} ({hint}); {rest}" if hint else f"{what}; {rest}"
 
 
 #: What a TOML value of each Python type looks like, for the type-error messages.
@@ -273,23 +273,22 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
             fail(f"key {table!r} is outside any table; put it under [study]")
         if table in cfg_types:
             fail(f"key {table!r} is outside any table; put it under [config]")
-        fail(_join(f"unknown table [{table}]", _suggest(table, TABLES), "the tables are [study] and [config]"))
+        fail(_unknown(f"unknown table [{table}]", _suggest(table, TABLES), "the tables are [study] and [config]"))
 
     study_raw = dict(raw.get("study", {}))
     config_raw = dict(raw.get("config", {}))
     for key in study_raw:
         if key not in STUDY_DEFAULTS:
-            hint = _suggest(key, STUDY_DEFAULTS)
-            if not hint and key in cfg_types:
-                hint = f"; {key!r} is an EpisodeConfig field: put it under [config]"
-            fail(_join(f"unknown key [study] {key}", hint, f"allowed keys: {', '.join(STUDY_DEFAULTS)}"))
+            # A misplaced key is more likely than a typo when the name is exact elsewhere.
+            hint = (f"{key!r} is an EpisodeConfig field: put it under [config]" if key in cfg_types
+                    else _suggest(key, STUDY_DEFAULTS))
+            fail(_unknown(f"unknown key [study] {key}", hint, f"allowed keys: {', '.join(STUDY_DEFAULTS)}"))
     for key in config_raw:
         if key not in cfg_types:
-            hint = _suggest(key, cfg_types)
-            if not hint and key in STUDY_DEFAULTS:
-                hint = f"; {key!r} belongs under [study]"
-            fail(_join(f"unknown key [config] {key}: not an EpisodeConfig field", hint,
-                       "studies/README.md lists them all"))
+            hint = (f"{key!r} belongs under [study]" if key in STUDY_DEFAULTS
+                    else _suggest(key, cfg_types))
+            fail(_unknown(f"unknown key [config] {key}: not an EpisodeConfig field", hint,
+                          "studies/README.md lists them all"))
 
     # Merge the overrides; remember which values came from where for the messages.
     given: dict[str, Any] = {}
@@ -317,13 +316,17 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
             if isinstance(v, bool) or not isinstance(v, want) or (
                     isinstance(v, list) and not all(isinstance(n, int) and not isinstance(n, bool) for n in v)):
                 bad(key, 'must be a string such as "all" or "1-8,20" (or a list of install numbers)')
+            if isinstance(v, list) and not v:
+                bad(key, 'is an empty list; write installs = "all" for every install')
             continue
         if not _type_ok(v, want):
             bad(key, f"must be {_TYPE_WORDS[want]}")
 
     if not NAME_PATTERN.fullmatch(values["name"]):
+        # Without a name key the name is the file's stem: say so, or the message is a puzzle.
+        origin = "" if "name" in study_raw else " (taken from the file name; set name = \"...\" in [study])"
         bad("name", "must be a non-empty name of letters, digits, '_', '-' or '.' (it names the results "
-                    "directory), starting with a letter or digit")
+                    f"directory), starting with a letter or digit{origin}")
     if values["episodes"] < 1:
         bad("episodes", "must be at least 1 (episodes per install)")
     if not 1 <= values["batch_size"] <= MAX_BATCH_SIZE:
@@ -358,6 +361,8 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
         plan = resolve_plan(script, config.gravity_scale)
     except ValueError as exc:  # ScriptError: the message names the install and the reason
         fail(f"[study] script: {exc}")
+    except OSError as exc:
+        fail(f"[study] script: cannot read {script}: {exc.strerror or exc}")
 
     spec = values["installs"]
     if isinstance(spec, list):

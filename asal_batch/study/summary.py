@@ -206,7 +206,7 @@ def summarize(df: pd.DataFrame, truss_installs: int = TRUSS_INSTALLS) -> str:
         "installs": o["installs"].astype(int),
         "episodes": o["episodes"].astype(int),
         "success %": o["success_pct"].map(_pct),
-        "95 % CI %": [f"[{_pct(a)}, {_pct(b)}]" for a, b in zip(o["ci_low_pct"], o["ci_high_pct"])],
+        "95 % CI": [f"[{_pct(a)}, {_pct(b)}]" for a, b in zip(o["ci_low_pct"], o["ci_high_pct"])],
         "confirm": o["confirm_per_episode"].map("{:.3f}".format),
         "manual id": o["manual_id_per_episode"].map("{:.3f}".format),
         "assist": o["assist_per_episode"].map("{:.3f}".format),
