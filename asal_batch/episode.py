@@ -48,7 +48,7 @@ class EpisodeConfig:
     gravity_scale: float = 1.0  # paper §1.3: the laboratory is 1 g; 0 is orbit
     strut_length_sigma: float = 0.25e-3  # choice: machined 2 m struts, +/-0.5 mm (2 sigma)
     receptacle_misalign_sigma: float = 1.0e-3  # choice: hardware misalignment per receptacle (paper §1.1)
-    receptacle_axis_sigma_deg: float = 0.3  # choice: receptacle axis misalignment (joint mating)
+    receptacle_axis_sigma_deg: float = 0.3  # choice: receptacle clocking about its axis (hardware misalignment, §1.1)
     base_position_sigma: float = 2.0e-3  # choice: rotary/linear motion base positioning, per axis
     vibration_sigma: float = 0.1e-3  # choice: structure jitter at each image (paper §1.1 "random vibrations")
     # --- targets ---------------------------------------------------------------
@@ -321,7 +321,9 @@ class EpisodeParams(NamedTuple):
             sag x gravity_scale + strut-length errors through the influence matrix
             + receptacle misalignment + base positioning error.
         target_offset: True target displacement from nominal (2, 3) [m].
-        axis_tilt: Receptacle axis misalignment (2, 2) [rad] about tool X and Z.
+        axis_tilt: Receptacle misalignment (2, 2) [rad]: clocking about the strut
+            axis (column 0, checked against the 2 deg joint tolerance) and a
+            second component kept for the vision-validation scenes.
         fab_bias: Target fabrication bias in target coordinates (2, 3) [m].
         intensity_scale: Multiplier of the lighting schedule (1 = nominal).
         shadow_scale: Shadow-bias multiplier.

@@ -518,7 +518,9 @@ def grasp_after_move(cfg, params, plan, row, gs: GraspState, sense, key):
         sense: Dict from the plant after the move: ``rel`` (2, 3) true groove minus
             finger centre in the end-effector frame (for the cross-fire bits and
             the outcome), ``torque`` (3,) wrist torque in the sensor frame,
-            ``rec_axis`` (2, 3) true receptacle axes, ``ee_y`` (3,) end-effector Y.
+            ``clocking`` (2,) [rad] rotation of each receptacle about the strut axis
+            against the end-effector (the joint-mating error), ``collided`` and
+            ``move_time``.
         key: PRNG key.
 
     Returns:
@@ -560,8 +562,8 @@ def grasp_after_move(cfg, params, plan, row, gs: GraspState, sense, key):
     captured = gs.captured | capture
     last = gs.slot >= GRASP_SLOTS - 1
     all_captured = jnp.all(captured | ~row.has_rec)
-    # Joint mating check once every receptacle is held (paper §4: 2 deg).
-    mis = jnp.degrees(jnp.arccos(jnp.clip(jnp.abs(sense["rec_axis"] @ sense["ee_y"]), 0.0, 1.0)))
+    # Joint mating check once every receptacle is held (paper §4: 2 deg about the strut axis).
+    mis = jnp.degrees(sense["clocking"])
     mis_bad = jnp.any((mis > cfg.joint_tolerance_deg) & row.has_rec) & all_captured & last
     failure = jnp.where(mis_bad & (failure == 0), int(Failure.JOINT_MISALIGNMENT), failure)
     failure = jnp.where(last & ~all_captured & (failure == 0), int(Failure.STEP_LIMIT), failure)

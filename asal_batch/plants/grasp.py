@@ -51,11 +51,15 @@ def wrist_targets(p0, r0, p1, r1):
 def sense_from(qpos_free, xmat_ee, site_xpos, xmat_rec, sensordata, row, params, p_true, r_true):
     """What the plant reports after a move (the controller reads only ``torque``)."""
     rel = jnp.stack([xmat_ee.T @ (site_xpos[3] - site_xpos[1]), xmat_ee.T @ (site_xpos[4] - site_xpos[2])])
-    # True receptacle axes: nominal axis turned by the pivot's rotation and its misalignment.
-    axes = jnp.einsum("sij,sj->si", xmat_rec, row.rec_axis)
-    tilt = params.axis_tilt
-    axes = jax.vmap(lambda a, t: P.rot_x(t[0]) @ P.rot_z(t[1]) @ a)(axes, tilt)
-    return {"rel": rel, "torque": sensordata[3:6], "rec_axis": axes, "ee_y": xmat_ee[:, 1],
+    # Joint mating (paper §4): the closed fingers clamp each vee groove, so what is
+    # left to the 2 deg tolerance is the rotation about the strut axis (pitch), which
+    # vision cannot correct. It is the end-effector's true pitch against the
+    # receptacle's own clocking error; gravity sag does not change it (paper §4:
+    # "because of the symmetry of the struts and nodes, pitch is not affected by the
+    # gravity deflections"), so the pivot's sag rotation is not counted.
+    ee_pitch = jnp.arctan2(xmat_ee[2, 0], xmat_ee[2, 2])
+    clocking = jnp.abs(ee_pitch - params.axis_tilt[:, 0])
+    return {"rel": rel, "torque": sensordata[3:6], "clocking": clocking,
             "collided": P.collides(p_true, r_true, row.obstacles, row.obstacle_ok)}
 
 

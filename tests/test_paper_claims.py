@@ -1,0 +1,76 @@
+"""Paper-claim tests (section 8 and the error sources of sections 3 and 7).
+
+Every install of the truss twice (204 episodes, one batch shape shared by all
+configurations, so one compile). Seeds are fixed; each tolerance is stated
+beside its assertion and was chosen so that the property, not the sampling
+noise, decides the outcome.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from asal_batch.episode import EpisodeConfig
+
+EPISODES_PER_INSTALL = 2
+SEED = 0
+
+
+@pytest.fixture(scope="module")
+def run(plan):
+    from asal_batch.runner import Runner, run_episodes
+
+    runner = Runner(plan)
+    cache = {}
+
+    def go(**changes):
+        key = tuple(sorted(changes.items()))
+        if key not in cache:
+            cache[key] = run_episodes(plan, EpisodeConfig(**changes), range(1, 103), EPISODES_PER_INSTALL,
+                                      seed=SEED, batch_size=204, runner=runner)
+        return cache[key]
+
+    return go
+
+
+def test_baseline_captures_and_estimates_as_the_paper_reports(run):
+    df = run()
+    assert len(df) == 204
+    # §8: receptacle capture succeeded in all cases; we allow 1 % (2 of 204).
+    capture_failed = df.failure.str.startswith("capture_miss") | (df.failure == "aborted_by_operator")
+    assert capture_failed.mean() <= 0.01
+    # §3: translation estimates consistently within +/-0.25 in on all three axes: >= 99.7 %.
+    for axis in "xyz":
+        assert df[f"within_{axis}"].sum() / df.images.sum() >= 0.997
+    # §8: every second target not visible from the VAP was found by the search.
+    assert (df.search_found == df.needed_search).all()
+    # §3: the angles are "almost random": more than 5 deg off most of the time (> 50 %).
+    assert df.angle_off_5deg.sum() / df.images.sum() > 0.5
+
+
+def test_fixed_lighting_fails_identification_close_in(run):
+    """§7: one intensity that suits 12 in saturates and bleeds the dots at 5.75 in."""
+    fixed = run(lighting="fixed")
+    near, far = fixed.id_fail_below_8in.sum(), fixed.id_fail_above_8in.sum()
+    assert near + far >= 100  # failures appear (hundreds of images in 204 episodes)
+    assert near / (near + far) >= 0.9  # and concentrate below 8 in
+    # The operator places the overlay instead: workload and robot time go up.
+    assert fixed.interventions_manual_id.sum() > 50
+    variable = run()
+    # Variable intensity: identification failures vanish (< 0.2 % of in-view images).
+    v_fail = variable.id_fail_below_8in.sum() + variable.id_fail_above_8in.sum()
+    assert v_fail / variable.in_view.sum() < 0.002
+    assert variable.robot_time_s.mean() < fixed.robot_time_s.mean()
+
+
+def test_y_capture_margin_shrunk_below_pose_error_lowers_success(run):
+    base = run().success.mean()
+    # The Y pose error (camera calibration, dot placement, robot repeatability) is
+    # about 0.04 in: a 0.05 in margin must cost at least 10 points of success.
+    tight = run(capture_margin_y_in=0.05)
+    assert tight.success.mean() <= base - 0.10
+    assert (tight.failure == "capture_miss_y").sum() > 0
+    # Widening the margin cannot raise success past 100 % nor below the baseline.
+    wide = run(capture_margin_y_in=0.5)
+    assert base <= wide.success.mean() <= 1.0
