@@ -40,7 +40,7 @@ from asal_batch import constants as C
 
 #: Physics time step [s] and steps per robot move. choice: 10 ms steps keep the
 #: stiffest explicit spring stable (armature caps its frequency, below); 30 steps
-#: (0.3 s) let the critically damped joints settle after each move.
+#: (0.3 s) per move: the wrist moves in the first third, the joints settle in the rest.
 TIMESTEP = 0.01
 SUBSTEPS = 30
 #: Highest natural frequency allowed to a joint [rad/s]; stiffer joints get armature.

@@ -41,7 +41,7 @@ def interp_pose(p0, r0, p1, r1, a):
 
 def wrist_targets(p0, r0, p1, r1):
     """Wrist pose for each physics substep of one robot move (moves, then holds)."""
-    n_move = (2 * bm.SUBSTEPS) // 3
+    n_move = bm.SUBSTEPS // 3
     alphas = jnp.minimum(jnp.arange(1, bm.SUBSTEPS + 1) / n_move, 1.0)
     ps, rs = jax.vmap(lambda a: interp_pose(p0, r0, p1, r1, a))(alphas)
     qs = jax.vmap(mat_to_quat)(rs)
