@@ -39,9 +39,14 @@ def interp_pose(p0, r0, p1, r1, a):
     return p0 + a * (p1 - p0), r0 @ P.rotvec(a * w)
 
 
+#: Physics substeps of a move spent moving; the rest settle (and the force-torque
+#: reading is averaged over them, as a filtered F/T sensor reports a static load).
+N_MOVE = bm.SUBSTEPS // 3
+
+
 def wrist_targets(p0, r0, p1, r1):
     """Wrist pose for each physics substep of one robot move (moves, then holds)."""
-    n_move = bm.SUBSTEPS // 3
+    n_move = N_MOVE
     alphas = jnp.minimum(jnp.arange(1, bm.SUBSTEPS + 1) / n_move, 1.0)
     ps, rs = jax.vmap(lambda a: interp_pose(p0, r0, p1, r1, a))(alphas)
     qs = jax.vmap(mat_to_quat)(rs)
@@ -109,11 +114,12 @@ def run_grasp_mjx(cfg, table, params, ap, fields):
             def sub(d, pq):
                 pw, qw = pq
                 d = d.replace(qpos=d.qpos.at[0:3].set(pw).at[3:7].set(qw), qvel=d.qvel.at[0:6].set(0.0))
-                return mjx.step(m, d), None
+                d = mjx.step(m, d)
+                return d, d.sensordata
 
-            d, _ = jax.lax.scan(sub, d, (ps, qs))
-            sense = sense_from(d.qpos[:7], d.xmat[2], d.site_xpos, d.xmat[3:5], d.sensordata, row, p,
-                               p_true, r_true)
+            d, sensed = jax.lax.scan(sub, d, (ps, qs))
+            sense = sense_from(d.qpos[:7], d.xmat[2], d.site_xpos, d.xmat[3:5], sensed[N_MOVE:].mean(axis=0),
+                               row, p, p_true, r_true)
             sense["move_time"] = jnp.linalg.norm(p_true - p_prev) / cfg.speed
             gs2, capture = P.grasp_after_move(cfg, p, plan, row, gs, sense, key)
             gs2 = jax.tree.map(lambda new, old: jnp.where(gs.done, old, new), gs2, gs)
@@ -190,15 +196,18 @@ def run_grasp_native(cfg, table, params, ap, fields, trace=None):
         for i in range(B):
             m, d = models[i], datas[i]
             d.eq_active[:] = active[i]
+            acc = np.zeros(m.nsensordata)
             for j in range(bm.SUBSTEPS):
                 d.qpos[0:3] = ps[i, j]
                 d.qpos[3:7] = qs[i, j]
                 d.qvel[0:6] = 0.0
                 mujoco.mj_step(m, d)
+                if j >= N_MOVE:
+                    acc += d.sensordata
             obs["xmat_ee"][i] = d.xmat[2].reshape(3, 3)
             obs["site_xpos"][i] = d.site_xpos
             obs["xmat_rec"][i] = d.xmat[3:5].reshape(2, 3, 3)
-            obs["sensordata"][i] = d.sensordata
+            obs["sensordata"][i] = acc / (bm.SUBSTEPS - N_MOVE)
         gs, capture = decide(params, plan, gs, obs, p_true, r_true, p_prev, k)
         if trace is not None:
             trace.append({"obs": obs, "gs": jax.tree.map(np.asarray, gs), "p_true": np.asarray(p_true)})
