@@ -74,3 +74,22 @@ def test_y_capture_margin_shrunk_below_pose_error_lowers_success(run):
     # Widening the margin cannot raise success past 100 % nor below the baseline.
     wide = run(capture_margin_y_in=0.5)
     assert base <= wide.success.mean() <= 1.0
+
+
+def test_tracking_approach_saves_robot_time(run):
+    """§9: processing images while moving shortens the vision-guided segment."""
+    incremental, tracking = run(), run(approach="tracking")
+    assert tracking.robot_time_s.mean() < incremental.robot_time_s.mean() - 3.0  # s per install
+    assert tracking.success.mean() >= 0.95
+
+
+def test_study_points_share_one_compile(run):
+    """Configurations are traced: the runs above (five configurations, one batch
+    shape) compiled each batch function once."""
+    from asal_batch.runner import _compiled
+
+    for cfg in ({}, {"lighting": "fixed"}, {"capture_margin_y_in": 0.05}):
+        run(**cfg)
+    fns = _compiled()
+    for name in ("sample", "approach", "grasp_mjx"):
+        assert fns[name]._cache_size() <= 2, name  # 204-episode batches (+ the 16-episode module)
