@@ -19,7 +19,7 @@ import importlib
 import inspect
 import os
 import sys
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 from asal_batch import constants as C
 
@@ -180,6 +180,9 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="results directory (default results/<study name>)")
     p.add_argument("--seed", metavar="S", default=None, help="study seed (overrides the file)")
     p.add_argument("--batch-size", metavar="B", default=None, help="episodes per jitted batch (overrides the file)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run in the results directory: completed batches are kept "
+                        "and skipped; refused if the study changed")
 
 
 def _run_overrides(args: argparse.Namespace) -> dict:
@@ -251,19 +254,21 @@ def _write_results(out: str, files: dict[str, Callable[[str], None]]) -> list[st
                 os.remove(tmp)
 
 
-def _summary_markdown(study, n_episodes: int, wall_s: float, text: str) -> str:
+def _summary_markdown(study, n_episodes: int, wall_s: float, text: str, n_points: int = 1,
+                      resumed: bool = False) -> str:
     given = ", ".join(f"{k} = {v!r}" for k, v in study.overrides) or "none"
     lines = [f"# {study.name}", ""]
     if study.description:
         lines += [study.description, ""]
+    per = f"; study points: {n_points}" if n_points > 1 else ""
     lines += [
         f"- study file: `{study.path}` (resolved copy: `study.toml`)",
         f"- command-line overrides: {given}",
-        f"- installs: {study.installs}; episodes per install: {study.episodes}; total: {n_episodes}",
+        f"- installs: {study.installs}; episodes per install: {study.episodes}{per}; total: {n_episodes}",
         f"- seed {study.seed}; backend {study.backend}; batch size {study.batch_size} "
-        f"(at most the run's {n_episodes} episodes)",
+        f"(at most the run's {n_episodes // max(n_points, 1)} episodes per point)",
         f"- assembly script: {study.script or 'packaged default'}",
-        f"- wall time: {wall_s:.1f} s",
+        f"- wall time: {wall_s:.1f} s" + (" (the last, resumed, invocation only)" if resumed else ""),
         "",
         "```text",
         text.rstrip("\n"),
@@ -278,40 +283,149 @@ def _write_text(path: str, text: str) -> None:
         fh.write(text)
 
 
+def _sweep_summary(df, points: list[dict]) -> str:
+    """The summary of a run: as before for one point; per point for a sweep.
+
+    A sweep gets a table of the points first (overrides, episodes, success rate with
+    its Wilson interval), then the full summary of each point under its heading.
+    """
+    from asal_batch.study.summary import summarize, wilson_interval
+
+    if len(points) == 1:
+        return summarize(df)
+    rows, blocks = [], []
+    for i, over in enumerate(points):
+        g = df[df["point"] == i]
+        desc = ", ".join(f"{k}={v!r}" for k, v in over.items())
+        k, n = int(g["success"].sum()), len(g)
+        lo, hi = wilson_interval(k, n)
+        rows.append(f"{i:>5}  {n:>8}  {100 * k / n:>8.1f}  [{100 * lo:5.1f}, {100 * hi:5.1f}]  {desc}")
+        blocks.append(f"== point {i}: {desc} ==\n{summarize(g.reset_index(drop=True))}")
+    head = f"{'point':>5}  {'episodes':>8}  {'success%':>8}  {'95% CI':>14}  overrides"
+    return "\n".join([f"study points: {len(points)}", head, *rows, ""]) + "\n" + "\n".join(blocks)
+
+
+class _PartRunner:
+    """Stands between :func:`run_episodes` and a :class:`Runner`: stores each batch as a
+    part when it completes, and hands back the stored part instead of running a batch
+    that a previous (interrupted) run completed.
+
+    ``run_episodes`` numbers the episodes of a point 0..n-1 and pads the last batch
+    by repeating its last episode, so a batch's index is its first episode index
+    divided by the batch size, and its real rows are the first ``min(batch, n - start)``.
+    """
+
+    def __init__(self, runner, store, batch: int, n_point: int):
+        self.runner, self.store, self.batch, self.n_point = runner, store, batch, n_point
+        self.ran = 0
+
+    def run_batch(self, cfg, installs, episodes, seed, point=0, backend="mjx"):
+        start = int(episodes[0])
+        index, k = start // self.batch, min(self.batch, self.n_point - start)
+        if self.store.has(point, index):
+            return self.store.read_part(point, index)
+        df = self.runner.run_batch(cfg, installs, episodes, seed, point, backend)
+        self.store.write_part(point, index, df.iloc[:k].reset_index(drop=True))
+        self.ran += 1
+        return df
+
+
 def _run_run(args: argparse.Namespace) -> int:
     # What the interrupt handler needs to say what happened and to tidy up.
-    state = {"out": None, "created": False, "done": 0, "total": None}
+    state = {"out": None, "created": False, "done": 0, "total": None, "store": None, "new_store": False}
     try:
         return _run_study(args, state)
     except BaseException as exc:
-        # Nothing partial is kept (resuming a run is later work): remove the
-        # directory this run made if it is still empty, whatever stopped the run.
-        if state["created"]:
-            try:
-                os.rmdir(state["out"])
-            except OSError:
-                pass
+        store = state["store"]
+        kept = store.n_parts if store is not None else 0
+        if kept == 0:
+            # Nothing worth resuming: leave no trace, so that the next plain run is not
+            # refused for a non-empty directory this run made.
+            if store is not None and state["new_store"]:
+                from asal_batch.study.store import MANIFEST, PARTS
+
+                for path in (os.path.join(state["out"], MANIFEST),):
+                    if os.path.exists(path):
+                        os.remove(path)
+                try:
+                    os.rmdir(os.path.join(state["out"], PARTS))
+                except OSError:
+                    pass
+            if state["created"]:
+                try:
+                    os.rmdir(state["out"])
+                except OSError:
+                    pass
         if not isinstance(exc, KeyboardInterrupt):
             raise
         where = (f"after {state['done']} of {state['total']} episodes" if state["total"] is not None
                  else "before the run started")
-        print(f"{PROG}: interrupted {where}; nothing was written", file=sys.stderr)
+        if kept:
+            total = store.manifest["points"] * store.manifest["batches_per_point"]
+            print(f"{PROG}: interrupted {where}; {kept} of {total} batches are kept in {state['out']}: "
+                  f"continue with {PROG} run {args.study} --resume"
+                  + (f" --out {args.out}" if args.out else ""), file=sys.stderr)
+        else:
+            print(f"{PROG}: interrupted {where}; nothing was written", file=sys.stderr)
         return EXIT_INTERRUPTED
 
 
+def _open_store(out: str, study, batch: int, n_points: int, n_batches: int, n_point: int, resume: bool, state):
+    """Create the result store of a fresh run, or reopen the one a run left.
+
+    Raises:
+        ValueError: Without ``--resume``, when ``out`` is not empty.
+        StoreError: With ``--resume``, when ``out`` holds another study or this study
+            changed since the run there started.
+    """
+    from asal_batch.study.store import MANIFEST, ResultStore, is_empty_dir, study_hash
+
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ValueError(f"--out {out!r} is a file, not a directory")
+    digest = study_hash(study, batch)
+    if resume and os.path.exists(os.path.join(out, MANIFEST)):
+        store = ResultStore.resume(out, study.name, digest)
+        _check_out_dir(out)
+        return store
+    if not is_empty_dir(out):
+        what = "holds no run manifest" if resume else "is not empty"
+        hint = "" if resume else "pass --resume to continue the run stored there, or "
+        raise ValueError(f"results directory {out!r} {what}; {hint}choose another --out "
+                         "(results are never overwritten)")
+    # --resume on an empty or new directory simply starts the run (handy in retry loops).
+    state["created"] = _check_out_dir(out)
+    store = ResultStore.create(out, study.name, digest, n_points, n_batches, n_point)
+    state["new_store"] = True
+    return store
+
+
 def _run_study(args: argparse.Namespace, state: dict) -> int:
+    import math
     import time
 
-    from asal_batch.study.config import load_study
+    from asal_batch.study.config import load_study, resolve_plan
+    from asal_batch.study.sweep import point_configs
 
     # Everything the run needs is checked here, before JAX compiles anything.
     study = load_study(args.study, _run_overrides(args))
     plan = study.plan()
     installs = study.install_numbers(plan)
-    n_total = len(installs) * study.episodes
+    points = study.points()
+    configs = point_configs(study)
+    n_point = len(installs) * study.episodes
+    n_total = n_point * len(points)
     out = args.out or os.path.join("results", study.name)
     state["out"] = out
-    state["created"] = _check_out_dir(out)
+
+    # A batch larger than a point would only simulate padding (a 4-episode trial of a
+    # study with batch_size 1024 would run 1024); episode draws do not depend on it.
+    # Every point has the same episode count, so every batch of the run has one
+    # shape, and (configuration being traced) the run compiles once.
+    batch = min(study.batch_size, n_point)
+    n_batches = math.ceil(n_point / batch)
+    store = _open_store(out, study, batch, len(points), n_batches, n_point, getattr(args, "resume", False), state)
+    state["store"] = store
+    resumed = store.n_parts > 0
 
     import contextlib
 
@@ -321,36 +435,50 @@ def _run_study(args: argparse.Namespace, state: dict) -> int:
     # optional warp package; stdout is for the summary (``run x.toml > summary.txt``).
     with contextlib.redirect_stdout(sys.stderr):
         from asal_batch.runner import Runner, run_episodes
-    from asal_batch.study.summary import summarize
+    from asal_batch.study.store import load_results
 
-    # A batch larger than the run would only simulate padding (a 4-episode trial of a
-    # study with batch_size 1024 would run 1024); episode draws do not depend on it.
-    batch = min(study.batch_size, n_total)
     used = f" ({batch} used)" if batch < study.batch_size else ""
-    print(f"{study.name}: {n_total} episodes ({len(installs)} installs x {study.episodes}), "
+    pts = f" x {len(points)} points" if len(points) > 1 else ""
+    print(f"{study.name}: {n_total} episodes ({len(installs)} installs x {study.episodes}{pts}), "
           f"backend {study.backend}, batch {study.batch_size}{used}, seed {study.seed} -> {out}", file=sys.stderr)
+    if resumed:
+        print(f"{study.name}: resuming; {store.n_parts} of {len(points) * n_batches} batches already done",
+              file=sys.stderr)
     state["total"] = n_total
     # disable=None: the bar shows on a terminal and stays out of logs and pipes.
     bar = tqdm.tqdm(total=n_total, desc=study.name, unit="ep", file=sys.stderr, disable=None,
                     dynamic_ncols=True)
 
-    def progress(done: int, total: int) -> None:
-        state["done"] = done
-        bar.update(done - bar.n)
-
+    # One Runner per plan: a gravity_scale factor resolves the plan (the scenarios)
+    # afresh, but the install table keeps its shape, so the compile is still shared.
+    runners: dict[float, Any] = {}
     t0 = time.perf_counter()
     try:
-        df = run_episodes(plan, study.config, installs, study.episodes, seed=study.seed, point=0,
-                          backend=study.backend, batch_size=batch, progress=progress,
-                          runner=Runner(plan))
+        for i, cfg in enumerate(configs):
+            point_plan = plan if cfg.gravity_scale == study.config.gravity_scale else \
+                resolve_plan(study.script, cfg.gravity_scale)
+            if cfg.gravity_scale not in runners:
+                runners[cfg.gravity_scale] = Runner(point_plan)
+            parts = _PartRunner(runners[cfg.gravity_scale], store, batch, n_point)
+
+            def progress(done: int, total: int, base: int = i * n_point) -> None:
+                state["done"] = base + done
+                bar.update(state["done"] - bar.n)
+
+            run_episodes(point_plan, cfg, installs, study.episodes, seed=study.seed, point=i,
+                         backend=study.backend, batch_size=batch, progress=progress, runner=parts)
     finally:
         bar.close()
     wall = time.perf_counter() - t0
-    text = summarize(df)
+    # The table is read back from the parts whether the run went in one go or was
+    # resumed, so both give the same table, value for value and dtype for dtype.
+    df = load_results(out)
+    text = _sweep_summary(df, points)
     paths = _write_results(out, {
         "episodes.parquet": lambda p: df.to_parquet(p, index=False),
         "study.toml": lambda p: _write_text(p, study.to_toml()),
-        "summary.md": lambda p: _write_text(p, _summary_markdown(study, n_total, wall, text)),
+        "summary.md": lambda p: _write_text(
+            p, _summary_markdown(study, n_total, wall, text, len(points), resumed)),
     })
     print(f"{study.name}: {n_total} episodes in {wall:.1f} s ({n_total / max(wall, 1e-9):.1f} episodes/s)",
           file=sys.stderr)

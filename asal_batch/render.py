@@ -129,3 +129,50 @@ def render_vap_view(plan, install_number: int, out_path: str | None = None, lens
         if not cv2.imwrite(str(out_path), cv2.cvtColor(both, cv2.COLOR_RGB2BGR)):
             raise OSError(f"could not write {out_path}")
     return {"images": images, "expected": expected, "path": out_path, "scene": scene}
+
+
+def render_radiance(model, data, headroom: float = 16.0, width: int = C.IMAGE_WIDTH_PX,
+                    height: int = C.IMAGE_HEIGHT_PX, cameras=CAMERAS) -> dict[str, np.ndarray]:
+    """Render linear RGB radiance (H, W, 3 float32) that may exceed the 8-bit white.
+
+    MuJoCo clamps shading at 1.0 (255), which hides how far a saturated dot is
+    over-exposed -- the quantity that sets how far a CCD blooms
+    (:mod:`asal_batch.sensing.ccd`). Shading is linear in the light colours
+    (no material here emits), so the frame is rendered twice, bracketed like
+    an HDR exposure: once as is, and once with every light (and the headlight)
+    dimmed by ``headroom``; clipped pixels of the first take the second's value
+    times ``headroom``. The model's lights are restored afterwards.
+
+    Args:
+        model: Compiled ``mujoco.MjModel``.
+        data: Its ``mujoco.MjData`` after ``mj_forward``.
+        headroom: Largest representable radiance, in units of the 8-bit white.
+        width: Image width [px].
+        height: Image height [px].
+        cameras: Camera names.
+
+    Returns:
+        ``{camera: radiance}``, 1.0 = what an unclamped render shows as 255.
+    """
+    if not headroom >= 1.0:
+        raise ValueError(f"headroom must be >= 1, got {headroom!r}")
+    normal = render_cameras(model, data, width, height, cameras)
+    hl = model.vis.headlight
+    saved = [model.light_diffuse.copy(), model.light_specular.copy(), model.light_ambient.copy(),
+             np.array(hl.diffuse), np.array(hl.specular), np.array(hl.ambient)]
+    try:
+        model.light_diffuse[:] = saved[0] / headroom
+        model.light_specular[:] = saved[1] / headroom
+        model.light_ambient[:] = saved[2] / headroom
+        hl.diffuse, hl.specular, hl.ambient = saved[3] / headroom, saved[4] / headroom, saved[5] / headroom
+        dim = render_cameras(model, data, width, height, cameras)
+    finally:
+        model.light_diffuse[:], model.light_specular[:], model.light_ambient[:] = saved[:3]
+        hl.diffuse, hl.specular, hl.ambient = saved[3], saved[4], saved[5]
+    out = {}
+    for cam in cameras:
+        lo = normal[cam].astype(np.float32) / 255.0
+        hi = dim[cam].astype(np.float32) * (headroom / 255.0)
+        # A channel at (or next to) 255 may be clamped: take the dimmed render there.
+        out[cam] = np.where(normal[cam] >= 254, hi, lo)
+    return out

@@ -1,6 +1,6 @@
 """Study files: read, validate and write back the TOML description of a run.
 
-A study file has two tables::
+A study file has two tables, and an optional third::
 
     [study]
     name = "paper_baseline"
@@ -14,6 +14,11 @@ A study file has two tables::
 
     [config]                  # any EpisodeConfig field
     lighting = "variable"
+
+    [sweep]                   # optional: several study points (see asal_batch.study.sweep)
+    method = "grid"
+    [sweep.factors]
+    fixed_intensity = [0.5, 1.0, 1.5]
 
 Everything is checked by :func:`load_study` before anything is compiled or run, so
 that a typo costs a second, not the minute of JAX compilation (or the hour of a
@@ -66,7 +71,7 @@ OVERRIDE_FLAGS = {
     "seed": "--seed",
     "batch_size": "--batch-size",
 }
-TABLES = ("study", "config")
+TABLES = ("study", "config", "sweep")
 
 
 class StudyError(ValueError):
@@ -92,6 +97,8 @@ class Study:
         overrides: ``(key, value)`` pairs that came from the command line rather
             than the file, in :data:`OVERRIDE_FLAGS` order (kept for the record
             written beside the results).
+        sweep: The validated ``[sweep]`` table
+            (:class:`~asal_batch.study.sweep.Sweep`), or ``None`` for a single point.
     """
 
     name: str
@@ -105,6 +112,13 @@ class Study:
     config: EpisodeConfig
     path: Path
     overrides: tuple[tuple[str, Any], ...] = ()
+    sweep: Any = None
+
+    def points(self) -> list[dict]:
+        """Point index -> EpisodeConfig overrides (``[{}]`` without a sweep)."""
+        from asal_batch.study.sweep import expand_points
+
+        return expand_points(self)
 
     def plan(self):
         """The resolved assembly plan of this study (cached; see :func:`resolve_plan`)."""
@@ -143,6 +157,8 @@ class Study:
         lines += ["", "[config]"]
         for f in dataclasses.fields(EpisodeConfig):
             lines.append(f"{f.name} = {toml_value(getattr(self.config, f.name))}")
+        if self.sweep is not None:
+            lines += [""] + self.sweep.to_toml()
         return "\n".join(lines) + "\n"
 
 
@@ -236,7 +252,8 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
 
     Raises:
         StudyError: For a missing or unreadable file, a TOML syntax error (with the
-            line), an unknown table or key (with the closest valid key), a value of
+            line), an unknown table or key (with the closest valid key), a bad
+            ``[sweep]`` (see :func:`~asal_batch.study.sweep.parse_sweep`), a value of
             the wrong type or out of range, an installs spec the plan does not
             have, a bad assembly script, or a configuration that
             :class:`~asal_batch.episode.EpisodeConfig` rejects (its message,
@@ -273,7 +290,7 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
             fail(f"key {table!r} is outside any table; put it under [study]")
         if table in cfg_types:
             fail(f"key {table!r} is outside any table; put it under [config]")
-        fail(_unknown(f"unknown table [{table}]", _suggest(table, TABLES), "the tables are [study] and [config]"))
+        fail(_unknown(f"unknown table [{table}]", _suggest(table, TABLES), "the tables are [study], [config] and [sweep]"))
 
     study_raw = dict(raw.get("study", {}))
     config_raw = dict(raw.get("config", {}))
@@ -351,6 +368,12 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
     except (ValueError, TypeError) as exc:
         fail(f"[config] {exc}")
 
+    sweep = None
+    if "sweep" in raw:
+        from asal_batch.study.sweep import parse_sweep
+
+        sweep = parse_sweep(raw["sweep"], config, values["seed"], where)
+
     script = None
     if values["script"].strip():
         script = (path.parent / values["script"]).resolve()
@@ -378,7 +401,7 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
         name=values["name"], description=values["description"], seed=values["seed"],
         episodes=values["episodes"], installs=spec, backend=values["backend"],
         batch_size=values["batch_size"], script=script, config=config, path=path,
-        overrides=tuple((k, given[k]) for k in OVERRIDE_FLAGS if k in given))
+        overrides=tuple((k, given[k]) for k in OVERRIDE_FLAGS if k in given), sweep=sweep)
 
 
 def config_field_docs() -> list[tuple[str, str, str]]:
