@@ -344,9 +344,9 @@ def _run_run(args: argparse.Namespace) -> int:
             if store is not None and state["new_store"]:
                 from asal_batch.study.store import MANIFEST, PARTS
 
-                for path in (os.path.join(state["out"], MANIFEST),):
-                    if os.path.exists(path):
-                        os.remove(path)
+                manifest = os.path.join(state["out"], MANIFEST)
+                if os.path.exists(manifest):
+                    os.remove(manifest)
                 try:
                     os.rmdir(os.path.join(state["out"], PARTS))
                 except OSError:

@@ -194,10 +194,6 @@ class InstallTable(NamedTuple):
     number: np.ndarray  # (n,) install numbers
 
 
-def _rot_local(rot: np.ndarray, v: np.ndarray) -> np.ndarray:
-    return v @ rot
-
-
 def build_install_table(plan: AssemblyPlan) -> InstallTable:
     """Stack the geometry the batch runs need for every install of a plan."""
     truss = plan.truss

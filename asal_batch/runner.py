@@ -9,9 +9,7 @@ padded), so a study compiles once per batch shape.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
-import time
 
 import jax
 import jax.numpy as jnp
@@ -83,7 +81,6 @@ class Runner:
         installs = np.asarray(installs, np.int32)
         episodes = np.asarray(episodes, np.int32)
         params = fns["sample"](self.table, knobs, seed, point, installs, episodes)
-        ap = fns["approach"](self.table, knobs, self.noise_params, params)
         fields = bm.episode_fields(self.table_np, installs, np.asarray(params.groove_offset),
                                    np.asarray(params.ee_roll_stiffness))
         jfields = {k: jnp.asarray(v) for k, v in fields.items()}

@@ -8,7 +8,6 @@ noise, decides the outcome.
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from asal_batch.episode import EpisodeConfig
@@ -84,12 +83,15 @@ def test_tracking_approach_saves_robot_time(run):
 
 
 def test_study_points_share_one_compile(run):
-    """Configurations are traced: the runs above (five configurations, one batch
-    shape) compiled each batch function once."""
+    """Configurations are traced: new study points of an already compiled batch
+    shape add no compilation (a static configuration would add one per point)."""
     from asal_batch.runner import _compiled
 
-    for cfg in ({}, {"lighting": "fixed"}, {"capture_margin_y_in": 0.05}):
-        run(**cfg)
+    run()
     fns = _compiled()
-    for name in ("sample", "approach", "grasp_mjx"):
-        assert fns[name]._cache_size() <= 2, name  # 204-episode batches (+ the 16-episode module)
+    names = ("sample", "approach", "grasp_mjx")
+    before = {n: fns[n]._cache_size() for n in names}
+    for changes in ({"capture_margin_x_in": 0.5}, {"gravity_scale": 0.5, "lens": "6mm"},
+                    {"search_roll_limit_deg": 2.0, "target_pattern": "keyed"}):
+        assert len(run(**changes)) == 204
+    assert {n: fns[n]._cache_size() for n in names} == before

@@ -14,7 +14,6 @@ All poses are in the install frame (the strut's nominal goal tool frame).
 from __future__ import annotations
 
 import enum
-import math
 from typing import NamedTuple
 
 import jax
@@ -444,7 +443,7 @@ def grasp_plan(cfg, row, ap: ApproachState):
     # Separation less (fig. 22): seven maneuvers.
     th = sm * jnp.arcsin(d / (2 * H))  # roll about the fixed end lifts the movable end into the plane
     be = -sm * jnp.arcsin(e / (2 * H))  # yaw about the fixed end brings the movable fingers forward
-    R2 = rot_x_about(Rg, th)
+    R2 = Rg @ rot_x(th)
     R3 = Rg @ rot_z(be) @ rot_x(th)
     R6 = Rg @ rot_z(be)
     g_m_final = g[f] + sm * 2 * H * Y
@@ -457,11 +456,6 @@ def grasp_plan(cfg, row, ap: ApproachState):
     plans = [direct, direct, greater, less]
     out = jax.tree.map(lambda *xs: jnp.stack(xs), *plans)
     return jax.tree.map(lambda x: x[scen], out)
-
-
-def rot_x_about(Rg, th):
-    """Orientation rolled by ``th`` about the tool X axis."""
-    return Rg @ rot_x(th)
 
 
 class GraspState(NamedTuple):

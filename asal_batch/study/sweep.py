@@ -163,10 +163,12 @@ def parse_sweep(raw: Any, base: EpisodeConfig, seed: int, where: str) -> Sweep:
         fail(f"expands to {n} points, more than {MAX_POINTS}; reduce the factor lists")
     # Check every point (and, for ranges, both ends, which a sample may miss) against
     # EpisodeConfig's rules now: a bad point found after hours of running costs the hours.
-    candidates = list(enumerate(_raw_points(sweep, seed)))
+    # The ends come first: a bad range is the mistake to name, not the sample it spoiled.
+    candidates: list = []
     if method != "grid":
         candidates += [("low end", {f: lh[0] for f, lh in sweep.factors}),
                        ("high end", {f: lh[1] for f, lh in sweep.factors})]
+    candidates += list(enumerate(_raw_points(sweep, seed)))
     for index, over in candidates:
         try:
             base.replace(**over)
