@@ -31,7 +31,7 @@ def report(name, df) -> None:
     images = df.images.sum()
     print(f"== {name}: {len(df)} episodes, success {df.success.mean():.4f}")
     print("   failures:", df.failure.value_counts().to_dict())
-    within = {a: round(df[f"within_{a}"].sum() / images, 5) for a in "xyz"}
+    within = {a: round(float(df[f"within_{a}"].sum() / images), 5) for a in "xyz"}
     print(f"   estimates within +/-0.25 in: {within} of {images}; "
           f"angles > 5 deg off: {df.angle_off_5deg.sum() / images:.3f}")
     print(f"   second target needed search: {df.needed_search.sum()}, found: {df.search_found.sum()}")

@@ -293,7 +293,7 @@ def test_killed_run_resumes_to_the_same_table(uninterrupted, tmp_path):
     assert 1 <= len(done) < 6
     assert not (out / "episodes.parquet").exists()
 
-    res = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, env=os.environ.copy(), timeout=180)
+    res = subprocess.run(cmd + ["--resume"], check=False, capture_output=True, text=True, env=os.environ.copy(), timeout=180)
     assert res.returncode == 0, res.stderr
     assert re.search(r"resuming; \d of 6 batches already done", res.stderr), res.stderr
     got = pd.read_parquet(out / "episodes.parquet").sort_values(["point", "episode"]).reset_index(drop=True)
@@ -302,3 +302,19 @@ def test_killed_run_resumes_to_the_same_table(uninterrupted, tmp_path):
     assert not got.duplicated(["point", "episode"]).any()
     assert len(got) == 24
     pd.testing.assert_frame_equal(got, want)
+
+
+def test_ctrl_c_after_a_part_keeps_it_and_names_resume(uninterrupted, tmp_path, monkeypatch, capsys):
+    real = S.ResultStore.write_part
+
+    def then_interrupt(self, point, batch, df):
+        real(self, point, batch, df)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(S.ResultStore, "write_part", then_interrupt)
+    out = tmp_path / "out"
+    code = cli.main(["run", str(uninterrupted["path"]), "--out", str(out)])
+    _, err = capsys.readouterr()
+    assert code == 130
+    assert "1 of 6 batches are kept" in err and "--resume" in err, err
+    assert len(S.load_results(out, allow_partial=True)) == 4

@@ -26,8 +26,9 @@ import hashlib
 import json
 import os
 import uuid
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import pandas as pd
 
@@ -134,7 +135,7 @@ class ResultStore:
         self._done = {(p["point"], p["batch"]): p for p in manifest["parts"]}
 
     @classmethod
-    def create(cls, root, name: str, digest: str, n_points: int, n_batches: int, n_rows: int) -> "ResultStore":
+    def create(cls, root, name: str, digest: str, n_points: int, n_batches: int, n_rows: int) -> ResultStore:
         """Start a store in an empty (or new) directory and write its manifest.
 
         Args:
@@ -154,14 +155,14 @@ class ResultStore:
         return store
 
     @classmethod
-    def open(cls, root) -> "ResultStore":
+    def open(cls, root) -> ResultStore:
         """Open an existing store (read its manifest, check its format)."""
         root = Path(root)
         manifest = read_manifest(root)
         return cls(root, manifest)
 
     @classmethod
-    def resume(cls, root, name: str, digest: str) -> "ResultStore":
+    def resume(cls, root, name: str, digest: str) -> ResultStore:
         """Open a store to continue the run of the same study.
 
         Raises:
@@ -201,7 +202,7 @@ class ResultStore:
         """Store the rows of one batch: part file first, then the manifest that lists it."""
         name = part_name(point, batch)
         atomic_write(self.root / PARTS / name, lambda p: df.to_parquet(p, index=False))
-        self._done[(point, batch)] = {"point": int(point), "batch": int(batch), "file": name, "rows": int(len(df)),
+        self._done[(point, batch)] = {"point": int(point), "batch": int(batch), "file": name, "rows": len(df),
                                       "episodes": [int(df["episode"].min()), int(df["episode"].max())]}
         self._write_manifest()
 

@@ -94,7 +94,14 @@ def parse_sweep(raw: Any, base: EpisodeConfig, seed: int, where: str) -> Sweep:
     Raises:
         StudyError: Naming the key, the bad value and what is allowed.
     """
-    from asal_batch.study.config import StudyError, _config_types, _suggest, _type_ok, _unknown, _TYPE_WORDS
+    from asal_batch.study.config import (
+        _TYPE_WORDS,
+        StudyError,
+        _config_types,
+        _suggest,
+        _type_ok,
+        _unknown,
+    )
 
     def fail(msg: str):
         raise StudyError(f"{where}: [sweep] {msg}")
