@@ -90,7 +90,7 @@ class CCDParams:
     black_level_dn: float = 0.0
     shot_noise: bool = True
 
-    def replace(self, **changes: Any) -> "CCDParams":
+    def replace(self, **changes: Any) -> CCDParams:
         """Copy with some fields changed (frozen: never mutated in place)."""
         return dataclasses.replace(self, **changes)
 
@@ -153,7 +153,7 @@ def bloom(charge: np.ndarray, params: CCDParams) -> np.ndarray:
             break
         rx = n * step * params.bloom_px_per_fullwell
         ry = rx * params.bloom_column_stretch
-        kx, ky = int(round(rx)), int(round(ry))
+        kx, ky = round(rx), round(ry)
         if kx == 0 and ky == 0:
             bloomed |= level.astype(np.uint8)
             continue

@@ -24,7 +24,8 @@ Failures come back as a status, never as numbers: ``ok``, ``no_target`` (no
 dot-like blob), ``too_few_dots`` (blobs but no complete pattern), ``bled``
 (no pattern and saturated blobs: over-exposure, §7), ``turned`` (only
 patterns turned 180 deg from every expected target were found), ``ambiguous``
-(several patterns and the rule cannot tell which is wanted).
+(several patterns and neither the database positions nor the rule can
+tell which is wanted).
 
 Frames: camera frame with OpenCV axes (x right, y down, z forward), metres;
 object frame = target frame (u, v, w = outward normal), origin the target centre.
@@ -34,7 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -104,6 +105,14 @@ class PipelineParams:
             for five points to count as one target [px]. choice: 1.5 px; real
             patterns fit to < 0.1 px (clean) and ~0.05 px with CCD noise, five
             dots drawn from two targets or stray glints miss by tens of pixels.
+        match_margin: When several patterns match the same expected target,
+            the nearest one (to its expected image position) is taken only if
+            the next is at least this many times farther. choice: 2.
+        max_roll_deg: Largest angle between a pattern's u axis in the image
+            and an expected target's for the two to match [deg]. choice: 25;
+            deflections and the +/-3 deg roll search (§7) turn a target by a
+            few degrees, the other receptacles of a node sit 60 deg or more
+            apart.
         dot_size_range: Allowed ratio of a dot's equivalent diameter to the
             one the pattern's size predicts (0.25 in per 1.4 in of u side).
             choice: (0.5, 2.5); perspective and thresholding shrink a dot,
@@ -123,6 +132,8 @@ class PipelineParams:
     max_blobs: int = 16
     ambiguity_ratio: float = 2.0
     max_reproj_px: float = 1.5
+    match_margin: float = 2.0
+    max_roll_deg: float = 25.0
     dot_size_range: tuple[float, float] = (0.5, 2.5)
 
 
@@ -145,7 +156,7 @@ class ExpectedTarget:
     name: str = ""
 
     @classmethod
-    def from_dots(cls, dots_px: np.ndarray, midpoint_distance: float = 0.0, name: str = "") -> "ExpectedTarget":
+    def from_dots(cls, dots_px: np.ndarray, midpoint_distance: float = 0.0, name: str = "") -> ExpectedTarget:
         """Expectation from the projected dots of a database target (5, 2) [px].
 
         Args:
@@ -194,7 +205,8 @@ class Pattern:
         centre_px: Image position of the target centre [px].
         u_dir_px: Image direction of the target u axis (unit 2-vector).
         key_error: Key-dot misfit relative to the short side (see params).
-        turned: Its u axis points against the matched expectation's.
+        turned: Matched no expected target, and its u axis points against
+            the nearest one's: a receptacle pointing the other way.
         expected_index: Index of the matched expected target, -1 if none.
     """
 
@@ -257,6 +269,26 @@ class PoseResult:
         """The pose is valid."""
         return self.status == "ok"
 
+    def as_observation(self) -> dict:
+        """The fields this result shares with the statistical model's output.
+
+        For comparing rendered-image results with
+        :class:`asal_batch.sensing.noise.ImageObservation` (the calibration
+        target): ``detected``, ``bled``, ``position`` (camera frame, m; NaN
+        when not detected) and ``angles`` (IPPE solution 0, rad; NaN when not
+        detected).
+
+        Returns:
+            Dict of those four fields.
+        """
+        nan3 = np.full(3, np.nan)
+        return {
+            "detected": self.ok,
+            "bled": self.status == "bled",
+            "position": self.position.copy() if self.ok else nan3,
+            "angles": self.angles[0].copy() if self.ok else nan3.copy(),
+        }
+
 
 # ---------------------------------------------------------------------------
 # Pattern geometry helpers
@@ -279,6 +311,12 @@ def _u_direction(dots: np.ndarray) -> np.ndarray:
     d = (dots[1] - dots[0]) + (dots[2] - dots[3])
     n = np.linalg.norm(d)
     return d / n if n > 0 else np.array([1.0, 0.0])
+
+
+def _unit(v) -> np.ndarray:
+    v = np.asarray(v, dtype=float)
+    n = np.linalg.norm(v)
+    return v / n if n > 0 else v
 
 
 def _model_uv() -> np.ndarray:
@@ -318,7 +356,7 @@ def identify(points: np.ndarray, areas: np.ndarray, params: PipelineParams) -> P
     hull = cv2.convexHull(points.astype(np.float32), returnPoints=False).ravel()
     if len(hull) != 4:
         return None
-    inner = [i for i in range(5) if i not in hull][0]
+    inner = next(i for i in range(5) if i not in hull)
     ring = [int(i) for i in hull]
     # Cyclic order as the model's when seen from the front (never mirrored:
     # the dots are on the front face).
@@ -441,8 +479,6 @@ def estimate_pose(image: np.ndarray, lens: str = C.DEFAULT_LENS,
     Returns:
         The :class:`PoseResult`.
     """
-    import cv2
-
     blobs, thr = find_blobs(image, params)
     res = PoseResult(status="no_target", threshold=thr, blobs=blobs, lens=lens)
     res.saturated = any(b.saturated_px >= params.bled_saturated_px for b in blobs)
@@ -489,28 +525,50 @@ def estimate_pose(image: np.ndarray, lens: str = C.DEFAULT_LENS,
             res.message = "no dot-like blob"
         return res
 
-    # Match patterns to expectations; drop those turned against their match.
+    # Match patterns to expectations. The keyed pattern gives each target's u
+    # direction in the image, a second cue beside its position: a pattern is
+    # matched to the nearest expected target whose u it follows (within
+    # max_roll_deg); failing that it is "turned" (u reversed: a receptacle
+    # pointing the other way) or belongs to no expected target.
     candidates = list(range(len(patterns)))
     if expected:
+        cos_max = np.cos(np.radians(params.max_roll_deg))
         for p in patterns:
-            d = [np.linalg.norm(p.centre_px - np.asarray(e.centre_px)) for e in expected]
-            p.expected_index = int(np.argmin(d))
-            e = expected[p.expected_index]
-            p.turned = e.u_dir_px is not None and float(np.dot(p.u_dir_px, e.u_dir_px)) < 0.0
-        candidates = [i for i, p in enumerate(patterns) if not p.turned]
+            d = np.array([np.linalg.norm(p.centre_px - np.asarray(e.centre_px)) for e in expected])
+            cos = np.array([1.0 if e.u_dir_px is None else float(np.dot(p.u_dir_px, _unit(e.u_dir_px)))
+                            for e in expected])
+            follows = cos >= cos_max
+            if follows.any():
+                p.expected_index = int(np.flatnonzero(follows)[np.argmin(d[follows])])
+            else:
+                nearest = int(np.argmin(d))
+                p.turned = bool(cos[nearest] < 0.0)
+        candidates = [i for i, p in enumerate(patterns) if p.expected_index >= 0]
         if not candidates:
-            res.status = "turned"
-            res.message = "only patterns turned 180 deg from the expected target (a receptacle pointing the other way)"
+            if any(p.turned for p in patterns):
+                res.status = "turned"
+                res.message = ("only patterns turned 180 deg from the expected target "
+                               "(a receptacle pointing the other way)")
+            else:
+                res.status = "no_target"
+                res.message = f"{len(patterns)} patterns, none oriented as an expected target"
             return res
-        # Paper §7: the target closest to the end-effector midpoint.
-        dist = [expected[patterns[i].expected_index].midpoint_distance for i in candidates]
-        order = np.argsort(dist)
-        if len(candidates) > 1 and (patterns[candidates[order[0]]].expected_index
-                                    == patterns[candidates[order[1]]].expected_index):
+        # Several patterns on one expected target: the one nearest its expected
+        # image position, if clearly nearer than the next (else ambiguous).
+        best: dict[int, tuple[int, bool]] = {}
+        for g in sorted({patterns[i].expected_index for i in candidates}):
+            members = [i for i in candidates if patterns[i].expected_index == g]
+            d = sorted((float(np.linalg.norm(patterns[i].centre_px - np.asarray(expected[g].centre_px))), i)
+                       for i in members)
+            clear = len(d) == 1 or d[1][0] >= params.match_margin * max(d[0][0], 1.0)
+            best[g] = (d[0][1], clear)
+        # Paper §7: of the targets found, the one closest to the end-effector midpoint.
+        g = min(best, key=lambda j: expected[j].midpoint_distance)
+        chosen, clear = best[g]
+        if not clear:
             res.status = "ambiguous"
-            res.message = "two patterns match the same expected target"
+            res.message = f"several patterns about equally near expected target {expected[g].name or g}"
             return res
-        chosen = candidates[int(order[0])]
     else:
         if len(patterns) > 1:
             res.status = "ambiguous"
@@ -597,7 +655,8 @@ def annotate(image: np.ndarray, result: PoseResult, axis_length: float = 0.75 * 
         A new (H, W, 3) RGB uint8 image: rejected blobs in red, accepted in
         yellow, the chosen pattern's dots numbered in TARGET_DOTS_IN order (key
         dot in magenta), u/v/w axes of IPPE solution 0 (red/green/blue) and of
-        solution 1 (thin), and the status line.
+        solution 1 (thin; ``cv2.drawFrameAxes`` colours are BGR, so on this RGB
+        image x shows blue and z red), and the status line.
     """
     import cv2
 
@@ -606,12 +665,12 @@ def annotate(image: np.ndarray, result: PoseResult, axis_length: float = 0.75 * 
     for b in result.blobs:
         if b.area < 3:
             continue
-        c = tuple(int(round(x)) for x in b.centroid)
+        c = tuple(round(x) for x in b.centroid)
         colour = (255, 220, 0) if b.accepted else (255, 40, 40)
         cv2.drawMarker(out, c, colour, cv2.MARKER_CROSS, 8, 1, cv2.LINE_AA)
     if result.dots_px is not None:
         for j, p in enumerate(result.dots_px):
-            c = tuple(int(round(x)) for x in p)
+            c = tuple(round(x) for x in p)
             colour = (255, 0, 255) if j == KEY_INDEX else (0, 255, 0)
             cv2.circle(out, c, 6, colour, 1, cv2.LINE_AA)
             cv2.putText(out, str(j), (c[0] + 7, c[1] - 7), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1, cv2.LINE_AA)

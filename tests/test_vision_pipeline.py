@@ -1,0 +1,305 @@
+"""The OpenCV pose pipeline and the CCD model, on rendered install-5 images.
+
+Install 5 (B1-T0) is a two-receptacle install: the left camera sees its own
+target and a second, similarly oriented target of node T0 (the paper's §7
+multiple-target case); the right camera sees its own target only, which
+appears turned 180 deg relative to the left one (its receptacle points the
+other way along the strut).
+
+Renders run with shadows off (speed; the shadow bias is the noise model's
+business) and through :func:`asal_batch.render.render_radiance` so that the
+CCD model sees over-exposure. Seeds: CCD noise seed 7 unless stated.
+Tolerances: 0.05 in per axis on the target centre (the brief), 1 px on dot
+identification.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import mujoco
+import numpy as np
+import pytest
+
+from asal_batch import constants as C
+from asal_batch.render import camera_pose, render_radiance
+from asal_batch.scene import build_install_scene
+from asal_batch.sensing import ccd
+from asal_batch.sensing import pipeline as P
+from asal_batch.sensing.noise import variable_intensity
+
+INSTALL = 5
+#: Target-centre tolerance per camera axis [in] (the brief; the paper's pose
+#: estimator was good to +/-0.25 in, §3).
+POS_TOL_IN = 0.05
+#: Dot identification tolerance [px].
+DOT_TOL_PX = 1.0
+SEED = 7
+FIXED = 1.0  # the light level that suits 12 in (paper §7)
+
+
+def _variable(range_in: float) -> float:
+    return float(variable_intensity(range_in * C.INCH))
+
+
+def make_shooter(plan):
+    """A cached renderer of install 5 at (range [in], intensity, yaw [deg]).
+
+    Each shot holds the radiance of both cameras and, per camera with a
+    receptacle, the true target centre (camera frame, m), the true dot image
+    points and the database expectations of every receptacle of that node.
+    """
+
+    @functools.cache
+    def _shoot(range_in: float, intensity: float, yaw_deg: float = 0.0):
+        truss = plan.truss
+        ins = plan[INSTALL]
+        pose = truss.tool_pose(ins.strut, range_in, aim=True)
+        if yaw_deg:
+            c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+            pose[:3, :3] = pose[:3, :3] @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        scene = build_install_scene(plan, INSTALL, wrist_pose=truss.local_pose(ins.strut, pose),
+                                    light_intensity=intensity)
+        model, data = scene.compile()
+        model.light_castshadow[:] = 0
+        radiance = render_radiance(model, data)
+        shot = {"scene": scene, "radiance": radiance, "cams": {}}
+        wrist = data.xpos[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "wrist")]
+        for side, node in scene.receptacle_sides.items():
+            cam = f"cam_{side}"
+            pos, rot = camera_pose(model, data, cam)
+            # Truth: the compiled scene's dot geoms (deflected, sagged) in the camera frame.
+            gid = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM,
+                                     f"node_{truss.node_names[node]}_rec{ins.strut}_dot{j}")
+                   for j in range(len(C.TARGET_DOTS_IN))]
+            dots_c = (data.geom_xpos[gid] - pos) @ rot
+            k = P.camera_matrix(scene.lens)
+            dots_px = dots_c[:, :2] / dots_c[:, 2:] * k[0, 0] + k[:2, 2]
+            # Database expectations: every receptacle of this node, undeflected.
+            expected = []
+            for s in truss.struts_at(node):
+                rec = truss.receptacle(s, node)
+                centre = scene.to_local(rec.target_centre)
+                expected.append(P.expected_from_world(
+                    scene.to_local(rec.target_dots()), pos, rot, scene.lens,
+                    midpoint_distance=float(np.linalg.norm(centre - wrist)),
+                    name="own" if s == ins.strut else f"{truss.node_names[node]}/{s}"))
+            shot["cams"][cam] = {"centre": dots_c[:4].mean(axis=0), "dots_px": dots_px,
+                                 "expected": expected}
+        return shot
+
+    return _shoot
+
+
+@pytest.fixture(scope="module")
+def shoot(plan):
+    """Module-wide cached :func:`make_shooter`."""
+    return make_shooter(plan)
+
+
+def _rgb8(radiance: np.ndarray) -> np.ndarray:
+    """The plain 8-bit render (what render_cameras returns) from the radiance."""
+    return np.clip(np.rint(radiance * 255.0), 0, 255).astype(np.uint8)
+
+
+def _check_position(res, truth_centre, label):
+    assert res.status == "ok", f"{label}: {res.status} ({res.message})"
+    err_in = (res.position - truth_centre) / C.INCH
+    assert np.all(np.abs(err_in) < POS_TOL_IN), f"{label}: centre error {err_in} in"
+    return err_in
+
+
+# ---------------------------------------------------------------------------
+# (a) clean renders of a known pose
+# ---------------------------------------------------------------------------
+@pytest.mark.parametrize("range_in", [C.VAP_RANGE_IN, 8.0])
+@pytest.mark.parametrize("cam", ["cam_l", "cam_r"])
+def test_clean_render_recovers_target_centre(shoot, range_in, cam):
+    """12 mm lens, tool at the VAP and at 8 in, no CCD model: centre within 0.05 in."""
+    shot = shoot(range_in, _variable(range_in))
+    truth = shot["cams"][cam]
+    res = P.estimate_pose(_rgb8(shot["radiance"][cam]), lens="12mm", expected=truth["expected"])
+    _check_position(res, truth["centre"], f"{cam} at {range_in} in")
+    assert np.abs(res.dots_px - truth["dots_px"]).max() < DOT_TOL_PX
+    assert res.patterns[res.chosen].expected_index >= 0
+    assert truth["expected"][res.patterns[res.chosen].expected_index].name == "own"
+    assert res.reproj_err_px[0] < 0.5
+
+
+def test_both_ippe_solutions_exposed(shoot):
+    """Both planar solutions agree on the translation; they differ in attitude."""
+    shot = shoot(C.VAP_RANGE_IN, 1.0)
+    res = P.estimate_pose(ccd.expose(shot["radiance"]["cam_l"], seed=SEED),
+                          expected=shot["cams"]["cam_l"]["expected"])
+    assert res.ok and res.rvecs.shape == (2, 3) and res.tvecs.shape == (2, 3)
+    assert np.all(np.abs(res.tvecs[0] - res.tvecs[1]) / C.INCH < POS_TOL_IN)
+    assert res.reproj_err_px[0] <= res.reproj_err_px[1]
+    assert not np.allclose(res.angles[0], res.angles[1], atol=np.radians(0.5))
+
+
+# ---------------------------------------------------------------------------
+# (b) lighting: fixed level bleeds at 5.75 in, variable schedule works
+# ---------------------------------------------------------------------------
+def test_fixed_light_bleeds_at_pose_e(shoot):
+    """Paper §7: the 12-in light level saturates the CCD at 5.75 in; the dots bleed."""
+    shot = shoot(C.POSE_E_RANGE_IN, FIXED)
+    image = ccd.expose(shot["radiance"]["cam_l"], seed=SEED)
+    res = P.estimate_pose(image, expected=shot["cams"]["cam_l"]["expected"])
+    assert res.status in ("bled", "too_few_dots"), res.status
+    assert res.position is None and res.rvecs is None
+    assert res.saturated
+    obs = res.as_observation()
+    assert not obs["detected"] and obs["bled"] == (res.status == "bled")
+    assert np.all(np.isnan(obs["position"]))
+
+
+def test_fixed_light_does_not_bleed_at_vap(shoot):
+    """The same level at 12 in is the one that suits: no saturation, pose ok."""
+    shot = shoot(C.VAP_RANGE_IN, FIXED)
+    image = ccd.expose(shot["radiance"]["cam_l"], seed=SEED)
+    res = P.estimate_pose(image, expected=shot["cams"]["cam_l"]["expected"])
+    _check_position(res, shot["cams"]["cam_l"]["centre"], "fixed light at 12 in")
+    chosen = res.patterns[res.chosen]
+    assert all(res.blobs[i].saturated_px == 0 for i in chosen.blob_indices)
+
+
+@pytest.mark.parametrize("range_in", [12.0, 9.0, C.POSE_E_RANGE_IN])
+@pytest.mark.parametrize("cam", ["cam_l", "cam_r"])
+def test_variable_light_succeeds(shoot, range_in, cam):
+    """Paper §7 fix: intensity scaled by (range / 12 in)^2 keeps the dots apart."""
+    shot = shoot(range_in, _variable(range_in))
+    truth = shot["cams"][cam]
+    res = P.estimate_pose(ccd.expose(shot["radiance"][cam], seed=SEED), expected=truth["expected"])
+    _check_position(res, truth["centre"], f"{cam} variable light at {range_in} in")
+    assert np.abs(res.dots_px - truth["dots_px"]).max() < DOT_TOL_PX
+
+
+# ---------------------------------------------------------------------------
+# (c) orientation and target selection
+# ---------------------------------------------------------------------------
+def test_turned_target_told_apart(shoot):
+    """The right camera's own target, expected as a receptacle pointing the other
+    way (u reversed), is reported as turned, not used."""
+    shot = shoot(C.VAP_RANGE_IN, 1.0)
+    truth = shot["cams"]["cam_r"]
+    image = ccd.expose(shot["radiance"]["cam_r"], seed=SEED)
+    own = truth["expected"][[e.name for e in truth["expected"]].index("own")]
+    ok = P.estimate_pose(image, expected=[own])
+    assert ok.status == "ok"
+    flipped = P.ExpectedTarget(own.centre_px, -own.u_dir_px, own.midpoint_distance, "other way")
+    res = P.estimate_pose(image, expected=[flipped])
+    assert res.status == "turned" and res.position is None
+    assert res.patterns and res.patterns[0].turned
+    # The right camera's own target is itself turned relative to the left camera's.
+    left_own = next(e for e in shot["cams"]["cam_l"]["expected"] if e.name == "own")
+    assert float(np.dot(own.u_dir_px, left_own.u_dir_px)) < -0.9
+
+
+def test_image_turned_180_keeps_dot_identity(shoot):
+    """Turning the image 180 deg (the target turned about its normal, nearly):
+    the dots keep their identity and the expected orientation rejects it."""
+    shot = shoot(C.VAP_RANGE_IN, 1.0)
+    truth = shot["cams"]["cam_r"]
+    image = ccd.expose(shot["radiance"]["cam_r"], seed=SEED)
+    turned = image[::-1, ::-1].copy()
+    flip = np.array([C.IMAGE_WIDTH_PX - 1.0, C.IMAGE_HEIGHT_PX - 1.0])
+    res_any = P.estimate_pose(turned)  # no expectation: either orientation accepted
+    assert res_any.ok
+    assert np.abs(res_any.dots_px - (flip - truth["dots_px"])).max() < DOT_TOL_PX
+    own = next(e for e in truth["expected"] if e.name == "own")
+    moved = P.ExpectedTarget(flip - own.centre_px, own.u_dir_px, 0.0, "own")
+    assert P.estimate_pose(turned, expected=[moved]).status == "turned"
+
+
+def test_selection_rule_closest_to_midpoint(shoot):
+    """Two patterns in the left camera: the paper's rule picks by the database
+    distance to the end-effector midpoint; without a database it is ambiguous."""
+    shot = shoot(C.VAP_RANGE_IN, 1.0)
+    truth = shot["cams"]["cam_l"]
+    image = ccd.expose(shot["radiance"]["cam_l"], seed=SEED)
+    res = P.estimate_pose(image, expected=truth["expected"])
+    assert res.ok and len(res.patterns) == 2
+    assert truth["expected"][res.patterns[res.chosen].expected_index].name == "own"
+    # Make the other target the closer one in the database: the rule follows.
+    other = next(p.expected_index for p in res.patterns
+             if truth["expected"][p.expected_index].name != "own")
+    swapped = [P.ExpectedTarget(e.centre_px, e.u_dir_px, 0.0 if i == other else 1.0, e.name)
+               for i, e in enumerate(truth["expected"])]
+    res2 = P.estimate_pose(image, expected=swapped)
+    assert res2.ok and res2.patterns[res2.chosen].expected_index == other
+    assert np.linalg.norm(res2.position - res.position) > 0.5 * C.INCH
+    assert P.estimate_pose(image).status == "ambiguous"
+    # Given only its own target, the sagged node puts both patterns about equally
+    # far from the expected position; the key's u direction tells them apart.
+    own = [e for e in truth["expected"] if e.name == "own"]
+    res3 = P.estimate_pose(image, expected=own)
+    assert res3.ok and np.allclose(res3.position, res.position)
+
+
+# ---------------------------------------------------------------------------
+# (d) nothing to see
+# ---------------------------------------------------------------------------
+def test_no_target_when_looking_away(shoot):
+    """End-effector yawed 180 deg at the VAP: the cameras look out of the truss."""
+    shot = shoot(C.VAP_RANGE_IN, 1.0, 180.0)
+    for cam in ("cam_l", "cam_r"):
+        res = P.estimate_pose(ccd.expose(shot["radiance"][cam], seed=SEED))
+        assert res.status == "no_target", (cam, res.status, res.message)
+
+
+def test_no_target_in_dark_noisy_frame():
+    """Lights off: only read and shot noise, which the threshold floor rejects."""
+    dark = np.full((C.IMAGE_HEIGHT_PX, C.IMAGE_WIDTH_PX), 0.02, np.float32)
+    res = P.estimate_pose(ccd.expose(dark, seed=SEED))
+    assert res.status == "no_target" and res.position is None
+
+
+# ---------------------------------------------------------------------------
+# CCD model and annotation
+# ---------------------------------------------------------------------------
+def _disc(level: float, radius: float = 10.0, size: int = 121) -> np.ndarray:
+    yy, xx = np.mgrid[:size, :size] - size // 2
+    return np.where(xx**2 + yy**2 <= radius**2, level, 0.0).astype(np.float32)
+
+
+def test_ccd_saturates_and_blooms_with_overexposure():
+    params = ccd.CCDParams(gain=1.0, shot_noise=False, read_noise_e=0.0, psf_sigma_px=0.0)
+    widths = []
+    for level in (0.5, 0.99, 1.5, 2.0, 3.0):
+        img = ccd.expose(_disc(level), params)
+        assert img.max() <= 255
+        widths.append(int(np.sum(img[60] > 0)))
+    assert widths[0] == widths[1]  # below full well: no bloom
+    assert widths[1] < widths[2] < widths[3] < widths[4]  # reach grows with exposure
+    assert ccd.expose(_disc(3.0), params).max() == 255
+
+
+def test_ccd_noise_is_seeded_and_has_expected_size():
+    flat = np.full((200, 200), 0.5 / 0.85, np.float32)  # half full well at the default gain
+    a = ccd.expose(flat, seed=SEED)
+    assert np.array_equal(a, ccd.expose(flat, seed=SEED))
+    assert not np.array_equal(a, ccd.expose(flat, seed=SEED + 1))
+    p = ccd.CCDParams()
+    e = 0.5 * p.full_well_e
+    want_dn = np.sqrt(e + p.read_noise_e**2) * 255.0 / p.full_well_e
+    assert abs(a.mean() - 127.5) < 0.5
+    assert abs(a.std() - want_dn) < 0.15 * want_dn
+
+
+def test_ccd_accepts_uint8_rgb():
+    rgb = np.zeros((48, 64, 3), np.uint8)
+    rgb[20:28, 30:38] = 200
+    img = ccd.expose(rgb, ccd.CCDParams(shot_noise=False, read_noise_e=0.0, psf_sigma_px=0.0))
+    assert img.shape == (48, 64) and img.dtype == np.uint8
+    assert img[24, 34] == round(200 * 0.85) and img[0, 0] == 0
+
+
+def test_annotate_draws(shoot):
+    shot = shoot(C.VAP_RANGE_IN, 1.0)
+    image = ccd.expose(shot["radiance"]["cam_r"], seed=SEED)
+    res = P.estimate_pose(image)
+    out = P.annotate(image, res)
+    assert out.shape == image.shape + (3,) and out.dtype == np.uint8
+    assert np.count_nonzero(np.any(out != image[..., None], axis=2)) > 200
+    failed = P.annotate(image, P.PoseResult(status="no_target", message="none"))
+    assert failed.shape == out.shape
