@@ -43,6 +43,10 @@ from asal_batch import constants as C
 #: (0.3 s) per move: the wrist moves in the first third, the joints settle in the rest.
 TIMESTEP = 0.01
 SUBSTEPS = 30
+#: Constraint solver: 16 iterations with a tight tolerance. choice: with 8, the
+#: C engine's solve stopped short under large wrist loads and its force-torque
+#: reading differed from MJX's by 2 %, enough to move a relieved end 0.02 in.
+SOLVER_ITERATIONS = 16
 #: Highest natural frequency allowed to a joint [rad/s]; stiffer joints get armature.
 MAX_OMEGA = 20.0
 #: Lumped mass of a node with its receptacles [kg] for the pivot's dynamics. choice.
@@ -73,7 +77,7 @@ def template_xml() -> str:
    <site name="groove_{s}" pos="0 {-y * 1.11:.3f} 0" size="0.005"/>
   </body>"""
     xml = f"""<mujoco model="asal_grasp_batch">
- <option timestep="{TIMESTEP}" gravity="0 0 0" integrator="implicitfast" iterations="8" ls_iterations="8"/>
+ <option timestep="{TIMESTEP}" gravity="0 0 0" integrator="implicitfast" iterations="{SOLVER_ITERATIONS}" ls_iterations="{SOLVER_ITERATIONS}" tolerance="1e-12"/>
  <worldbody>
   <body name="wrist">
    <freejoint name="robot"/>

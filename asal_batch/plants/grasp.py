@@ -75,7 +75,7 @@ def _slot_controller(cfg, params, row, plan, gs, key):
     return p_cmd, r_cmd, p_true, r_true
 
 
-def run_grasp_mjx(cfg, table, params, ap, fields):
+def run_grasp_mjx(cfg, table, params, ap, fields, return_trace: bool = False):
     """Batched grasp sequences in MJX (call under jit).
 
     Args:
@@ -86,7 +86,8 @@ def run_grasp_mjx(cfg, table, params, ap, fields):
         fields: Per-episode model fields (``batch_model.episode_fields``), JAX arrays.
 
     Returns:
-        Batched final :class:`~asal_batch.guidance.procedure.GraspState`.
+        Batched final :class:`~asal_batch.guidance.procedure.GraspState`; with
+        ``return_trace`` also the per-slot plant reports (for parity debugging).
     """
     from mujoco import mjx
 
@@ -124,11 +125,12 @@ def run_grasp_mjx(cfg, table, params, ap, fields):
             gs2, capture = P.grasp_after_move(cfg, p, plan, row, gs, sense, key)
             gs2 = jax.tree.map(lambda new, old: jnp.where(gs.done, old, new), gs2, gs)
             active = active | (capture & ~gs.done)
-            return (d, gs2, p_true, r_true, active), None
+            return (d, gs2, p_true, r_true, active), {"rel": sense["rel"], "torque": sense["torque"],
+                                                       "roll_offset": gs2.roll_offset}
 
         carry = (d, gs, p0, r0, jnp.zeros(2, bool))
-        (d, gs, _, _, _), _ = jax.lax.scan(slot, carry, keys)
-        return gs
+        (d, gs, _, _, _), trace = jax.lax.scan(slot, carry, keys)
+        return (gs, trace) if return_trace else gs
 
     return jax.vmap(one, in_axes=(in_axes, 0, 0, 0))(mxb, params, ap, fields["qpos0"])
 
