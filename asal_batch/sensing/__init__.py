@@ -2,6 +2,11 @@
 
 ``camera``  pinhole model of the end-effector CCD camera (OpenCV frame).
 ``noise``   the statistical camera model of the pose estimator (``noise`` sensor).
+``ccd``     the CCD model applied to rendered frames (exposure, saturation, bleeding, noise).
+``pipeline`` the OpenCV pose pipeline on camera images (the ``vision`` sensor's estimator).
+
+``ccd`` and ``pipeline`` need OpenCV and are imported on use
+(``from asal_batch.sensing import pipeline``), so the batch path does not load them.
 """
 
 from asal_batch.sensing.camera import (
