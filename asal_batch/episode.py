@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from asal_batch import constants as C
+from asal_batch.truss.deflection import pivot_compliance
 from asal_batch.truss.script import AssemblyPlan, Scenario
 
 IN = C.INCH
@@ -67,6 +68,7 @@ class EpisodeConfig:
     robot_bias_rot_sigma_deg: float = 0.25  # choice
     robot_move_sigma: float = 0.005 * IN  # choice: repeatability, fresh each move
     vap_arrival_sigma: float = 0.1 * IN  # choice: end of the planned gross motion, per axis
+    vap_arrival_rot_sigma_deg: float = 0.1  # choice: its orientation error, per axis
     ee_roll_stiffness: float = 2000.0  # choice (asal_batch.scene.EE_ROLL_STIFFNESS)
     ee_roll_stiffness_spread: float = 0.1  # choice: relative spread per episode
     # --- procedure -----------------------------------------------------------------
@@ -232,7 +234,6 @@ def build_install_table(plan: AssemblyPlan) -> InstallTable:
                 if d < best_dot:
                     best, best_dot = r2, d
             if best is not None:
-                _, rot2, _, _ = truss.insertion_frame(best.strut)
                 # Mounted like ours: facing this install's approach if its own frame agrees.
                 normal = best.target_normal @ rot
                 opp[s] = [loc(best.target_centre), best.target_u @ rot, best.target_v @ rot, normal]
@@ -245,33 +246,11 @@ def build_install_table(plan: AssemblyPlan) -> InstallTable:
             grav[s] = ins.deflection.gravity[k] @ rot
             gravt[s] = ins.deflection.target_gravity[k] @ rot
             infl[s] = np.einsum("ij,ik->jk", rot, ins.deflection.influence[k])
-            comp = rot.T @ ins.deflection.compliance[k] @ rot
-            # Pivot at the least-sagging installed neighbour (see asal_batch.scene).
-            neigh = []
-            for sid in ins.preinstalled:
-                st = truss.struts[sid]
-                if node in (st.node_a, st.node_b):
-                    other = st.node_b if st.node_a == node else st.node_a
-                    neigh.append((float(np.linalg.norm(ins.deflection.nodes_gravity[other, :3])), other))
-            if neigh and np.trace(comp) > 1e-10:
-                pnode = min(neigh)[1]
-                pivot[s] = loc(truss.node_pos[pnode])
-                arm = groove[s] - pivot[s]
-                R = np.linalg.norm(arm)
-                rh = arm / R
-                gdir = np.array([0.0, 0.0, -1.0]) @ rot
-                e1 = np.cross(rh, gdir)
-                if np.linalg.norm(e1) < 1e-6:
-                    e1 = np.cross(rh, [1.0, 0.0, 0.0])
-                e1 /= np.linalg.norm(e1)
-                e2 = np.cross(e1, rh)
-                paxes[s] = [e1, e2, rh]
-                for j, e in enumerate((e1, e2)):
-                    t = np.cross(e, rh)
-                    c = float(t @ comp @ t)
-                    stiff[s, j] = min(R**2 / c, RIGID_STIFFNESS) if c > 1e-12 else RIGID_STIFFNESS
-                c = float(rh @ comp @ rh)
-                stiff[s, 2] = min(1.0 / c, RIGID_STIFFNESS) if c > 1e-12 else RIGID_STIFFNESS
+            pc = pivot_compliance(truss, ins, k)
+            if pc is not None:
+                pivot[s] = loc(pc.pivot)
+                paxes[s] = pc.axes @ rot
+                stiff[s] = np.minimum(pc.stiffness, RIGID_STIFFNESS)
             else:
                 # Rigidly held (a base node): a stiff short pivot just behind the groove.
                 pivot[s] = groove[s] - 0.5 * axis[s]
@@ -367,7 +346,7 @@ def sample_episode(cfg: EpisodeConfig, table, key, install, episode) -> EpisodeP
     Returns:
         The :class:`EpisodeParams` of the episode.
     """
-    ks = jax.random.split(key, 12)
+    ks = jax.random.split(key, 13)
     n_struts = table.influence.shape[-1]
     normal = jax.random.normal
     strut_err = cfg.strut_length_sigma * normal(ks[0], (n_struts,))
@@ -388,7 +367,7 @@ def sample_episode(cfg: EpisodeConfig, table, key, install, episode) -> EpisodeP
     robot_bias = jnp.concatenate([cfg.robot_bias_sigma * normal(ks[6], (3,)),
                                   jnp.deg2rad(cfg.robot_bias_rot_sigma_deg) * normal(ks[7], (3,))])
     vap_error = jnp.concatenate([cfg.vap_arrival_sigma * normal(ks[8], (3,)),
-                                 jnp.deg2rad(0.1) * normal(ks[8], (3,))])
+                                 jnp.deg2rad(cfg.vap_arrival_rot_sigma_deg) * normal(ks[12], (3,))])
     cam = jnp.concatenate([cfg.camera_mount_sigma * normal(ks[9], (2, 3)),
                            jnp.deg2rad(cfg.camera_mount_rot_sigma_deg) * normal(ks[10], (2, 3))], axis=1)
     k_roll = cfg.ee_roll_stiffness * jnp.exp(cfg.ee_roll_stiffness_spread * normal(ks[11], ()))

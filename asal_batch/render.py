@@ -38,12 +38,10 @@ def camera_pose(model, data, camera: str) -> tuple[np.ndarray, np.ndarray]:
     """Camera position and OpenCV-convention axes (columns: right, down, forward)."""
     import mujoco
 
+    from asal_batch.sensing.camera import rotation_from_mujoco
+
     cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
-    pos = data.cam_xpos[cid].copy()
-    mat = data.cam_xmat[cid].reshape(3, 3)
-    # MuJoCo camera: x right, y up, looks along -z. OpenCV: x right, y down, z forward.
-    rot = np.stack([mat[:, 0], -mat[:, 1], -mat[:, 2]], axis=1)
-    return pos, rot
+    return data.cam_xpos[cid].copy(), np.asarray(rotation_from_mujoco(data.cam_xmat[cid]), dtype=float)
 
 
 def project(points: np.ndarray, cam_pos: np.ndarray, cam_rot: np.ndarray, fovy_deg: float,

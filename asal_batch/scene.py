@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from asal_batch import constants as C
+from asal_batch.truss.deflection import pivot_compliance
 from asal_batch.truss.script import AssemblyPlan, Install
 
 #: Wrist roll compliance of robot plus end-effector [N m/rad]. choice: a 20 N pull
@@ -500,38 +501,21 @@ def _movable_model(plan: AssemblyPlan, ins: Install, k: int, gs: float, local, n
     truss = plan.truss
     n = ins.receptacle_nodes[k]
     defl = ins.deflection
-    # Pivot: the installed neighbour that sags least (the most firmly held attached end).
-    neigh = []
-    for s in ins.preinstalled:
-        st = truss.struts[s]
-        if n in (st.node_a, st.node_b):
-            other = st.node_b if st.node_a == n else st.node_a
-            neigh.append((float(np.linalg.norm(defl.nodes_gravity[other, :3])), other))
-    if not neigh:
+    pc = pivot_compliance(truss, ins, k, gravity_scale=gs)
+    if pc is None:
         raise ValueError(f"install {ins.number}: movable node {truss.node_names[n]} has no installed strut")
-    pivot_node = min(neigh)[1]
-    pivot = local(node_now(pivot_node))
-    groove = local(truss.receptacle(ins.strut, n).groove_centre)
-    arm = groove - pivot
-    R = float(np.linalg.norm(arm))
-    rhat = arm / R
-    g_dir = local(np.array([0.0, 0.0, -1.0])) - local(np.zeros(3))
-    e1 = np.cross(rhat, g_dir)
-    if np.linalg.norm(e1) < 1e-6:
-        e1 = np.cross(rhat, [1.0, 0.0, 0.0]) if abs(rhat[0]) < 0.9 else np.cross(rhat, [0.0, 1.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(e1, rhat)
-    axes = np.stack([e1, e2, rhat])
+    pivot_node = pc.node
+    pivot = local(pc.pivot)
     R_lb = np.stack([local(np.eye(3)[i]) - local(np.zeros(3)) for i in range(3)], axis=1)  # base->local
-    comp_local = R_lb @ defl.compliance[k] @ R_lb.T
+    axes = pc.axes @ R_lb.T
+    rhat = axes[2]
+    R = float(np.linalg.norm(local(truss.receptacle(ins.strut, n).groove_centre) - pivot))
     sag = gs * (R_lb @ defl.gravity[k])
-    stiffness = np.zeros(3)
+    stiffness = np.where(np.isfinite(pc.stiffness), pc.stiffness, PIVOT_RIGID_STIFFNESS)
     q_static = np.zeros(3)
     for j, e in enumerate(axes):
         # Hinges: tangent direction of the arc and arm length; slide: along the arm.
         direction, scale = (np.cross(e, rhat), R) if j < 2 else (rhat, 1.0)
-        c = float(direction @ comp_local @ direction)
-        stiffness[j] = scale**2 / c if c > 1e-12 else PIVOT_RIGID_STIFFNESS
         q_static[j] = float(sag @ direction) / scale
     # Rest positions are set against MuJoCo's own gravity at the sagged pose.
     springref = q_static.copy()

@@ -176,5 +176,7 @@ def test_roll_compliance_reads_on_the_wrist_sensor(scene5):
     roll = data.qpos[model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "ee_roll")]]
     torque = data.sensordata[model.sensor_adr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, "wrist_torque")]:][:3]
     expected = 20.0 * C.END_EFFECTOR_LENGTH / 2
-    assert roll > 0 and abs(roll * 2000.0 - expected) < 0.05 * expected
+    from asal_batch.scene import EE_ROLL_STIFFNESS
+
+    assert roll > 0 and abs(roll * EE_ROLL_STIFFNESS - expected) < 0.05 * expected
     assert abs(abs(torque[0]) - expected) < 0.05 * expected

@@ -484,7 +484,7 @@ def grasp_init(ap: ApproachState) -> GraspState:
                       misalign_deg=jnp.zeros(2))
 
 
-def grasp_command(cfg, plan, gs: GraspState, row=None):
+def grasp_command(cfg, plan, gs: GraspState, row):
     """The commanded pose of the current slot, with the accumulated roll relief.
 
     The relief rolls the wrist about the end that is still free (the fixed
@@ -493,7 +493,7 @@ def grasp_command(cfg, plan, gs: GraspState, row=None):
     """
     ps, rs, _ = plan
     k = jnp.minimum(gs.slot, GRASP_SLOTS - 1)
-    free = 0 if row is None else 1 - jnp.maximum(row.movable, 0)
+    free = 1 - jnp.maximum(row.movable, 0)
     end_local = SIDE_SIGN[free] * H * jnp.array([0.0, 1.0, 0.0])
     end = ps[k] + rs[k] @ end_local
     r = rs[k] @ rot_x(gs.roll_offset)

@@ -53,7 +53,7 @@ def wrist_targets(p0, r0, p1, r1):
     return ps, qs
 
 
-def sense_from(qpos_free, xmat_ee, site_xpos, xmat_rec, sensordata, row, params, p_true, r_true):
+def sense_from(xmat_ee, site_xpos, xmat_rec, sensordata, row, params, p_true, r_true):
     """What the plant reports after a move (the controller reads only ``torque``)."""
     rel = jnp.stack([xmat_ee.T @ (site_xpos[3] - site_xpos[1]), xmat_ee.T @ (site_xpos[4] - site_xpos[2])])
     # Joint mating (paper §4): the closed fingers clamp each vee groove, so what is
@@ -119,7 +119,7 @@ def run_grasp_mjx(cfg, table, params, ap, fields, return_trace: bool = False):
                 return d, d.sensordata
 
             d, sensed = jax.lax.scan(sub, d, (ps, qs))
-            sense = sense_from(d.qpos[:7], d.xmat[2], d.site_xpos, d.xmat[3:5], sensed[N_MOVE:].mean(axis=0),
+            sense = sense_from(d.xmat[2], d.site_xpos, d.xmat[3:5], sensed[N_MOVE:].mean(axis=0),
                                row, p, p_true, r_true)
             sense["move_time"] = jnp.linalg.norm(p_true - p_prev) / cfg.speed
             gs2, capture = P.grasp_after_move(cfg, p, plan, row, gs, sense, key)
@@ -133,6 +133,45 @@ def run_grasp_mjx(cfg, table, params, ap, fields, return_trace: bool = False):
         return (gs, trace) if return_trace else gs
 
     return jax.vmap(one, in_axes=(in_axes, 0, 0, 0))(mxb, params, ap, fields["qpos0"])
+
+
+# The native plant's controller steps, jitted once at module level (configuration,
+# table and slot index are traced), so repeated native runs do not recompile.
+@jax.jit
+def _native_start(cfg, table, params, ap):
+    def one(p, a):
+        row = jax.tree.map(lambda x: x[p.install], table)
+        r_e = a.r_base @ P.pitch_up(P.aim(a.range_m))
+        p0, r0 = P.robot_true_pose(p, a.p_cmd, r_e, jax.random.fold_in(p.key, 21), 0.0)
+        return P.grasp_plan(cfg, row, a), P.grasp_init(a), p0, r0
+    return jax.vmap(one)(params, ap)
+
+
+@jax.jit
+def _native_command(cfg, table, params, plan, gs, k):
+    def one(p, pl, g):
+        row = jax.tree.map(lambda x: x[p.install], table)
+        key = jax.random.split(jax.random.fold_in(p.key, 23), P.GRASP_SLOTS)[k]
+        return _slot_controller(cfg, p, row, pl, g, key)
+    return jax.vmap(one)(params, plan, gs)
+
+
+@jax.jit
+def _native_targets(p_prev, r_prev, p_true, r_true):
+    return jax.vmap(wrist_targets)(p_prev, r_prev, p_true, r_true)
+
+
+@jax.jit
+def _native_decide(cfg, table, params, plan, gs, obs, p_true, r_true, p_prev, k):
+    def one(p, pl, g, o, pt, rt, pp):
+        row = jax.tree.map(lambda x: x[p.install], table)
+        key = jax.random.split(jax.random.fold_in(p.key, 23), P.GRASP_SLOTS)[k]
+        sense = sense_from(o["xmat_ee"], o["site_xpos"], o["xmat_rec"], o["sensordata"], row, p, pt, rt)
+        sense["move_time"] = jnp.linalg.norm(pt - pp) / cfg.speed
+        g2, capture = P.grasp_after_move(cfg, p, pl, row, g, sense, key)
+        g2 = jax.tree.map(lambda new, old: jnp.where(g.done, old, new), g2, g)
+        return g2, capture & ~g.done
+    return jax.vmap(one)(params, plan, gs, obs, p_true, r_true, p_prev)
 
 
 def run_grasp_native(cfg, table, params, ap, fields, trace=None):
@@ -155,44 +194,11 @@ def run_grasp_native(cfg, table, params, ap, fields, trace=None):
         models.append(m)
         datas.append(d)
 
-    @jax.jit
-    def start(params, ap):
-        def one(p, a):
-            row = jax.tree.map(lambda x: x[p.install], table)
-            r_e = a.r_base @ P.pitch_up(P.aim(a.range_m))
-            p0, r0 = P.robot_true_pose(p, a.p_cmd, r_e, jax.random.fold_in(p.key, 21), 0.0)
-            return P.grasp_plan(cfg, row, a), P.grasp_init(a), p0, r0
-        return jax.vmap(one)(params, ap)
-
-    @jax.jit
-    def command(params, plan, gs, k):
-        def one(p, pl, g):
-            row = jax.tree.map(lambda x: x[p.install], table)
-            key = jax.random.split(jax.random.fold_in(p.key, 23), P.GRASP_SLOTS)[k]
-            return _slot_controller(cfg, p, row, pl, g, key)
-        return jax.vmap(one)(params, plan, gs)
-
-    @jax.jit
-    def targets(p_prev, r_prev, p_true, r_true):
-        return jax.vmap(wrist_targets)(p_prev, r_prev, p_true, r_true)
-
-    @jax.jit
-    def decide(params, plan, gs, obs, p_true, r_true, p_prev, k):
-        def one(p, pl, g, o, pt, rt, pp):
-            row = jax.tree.map(lambda x: x[p.install], table)
-            key = jax.random.split(jax.random.fold_in(p.key, 23), P.GRASP_SLOTS)[k]
-            sense = sense_from(None, o["xmat_ee"], o["site_xpos"], o["xmat_rec"], o["sensordata"], row, p, pt, rt)
-            sense["move_time"] = jnp.linalg.norm(pt - pp) / cfg.speed
-            g2, capture = P.grasp_after_move(cfg, p, pl, row, g, sense, key)
-            g2 = jax.tree.map(lambda new, old: jnp.where(g.done, old, new), g2, g)
-            return g2, capture & ~g.done
-        return jax.vmap(one)(params, plan, gs, obs, p_true, r_true, p_prev)
-
-    plan, gs, p_prev, r_prev = start(params, ap)
+    plan, gs, p_prev, r_prev = _native_start(cfg, table, params, ap)
     active = np.zeros((B, 2), bool)
     for k in range(P.GRASP_SLOTS):
-        _, _, p_true, r_true = command(params, plan, gs, k)
-        ps, qs = (np.asarray(x) for x in targets(p_prev, r_prev, p_true, r_true))
+        _, _, p_true, r_true = _native_command(cfg, table, params, plan, gs, k)
+        ps, qs = (np.asarray(x) for x in _native_targets(p_prev, r_prev, p_true, r_true))
         obs = {"xmat_ee": np.zeros((B, 3, 3)), "site_xpos": np.zeros((B, 5, 3)),
                "xmat_rec": np.zeros((B, 2, 3, 3)), "sensordata": np.zeros((B, 6))}
         for i in range(B):
@@ -210,7 +216,7 @@ def run_grasp_native(cfg, table, params, ap, fields, trace=None):
             obs["site_xpos"][i] = d.site_xpos
             obs["xmat_rec"][i] = d.xmat[3:5].reshape(2, 3, 3)
             obs["sensordata"][i] = acc / (bm.SUBSTEPS - N_MOVE)
-        gs, capture = decide(params, plan, gs, obs, p_true, r_true, p_prev, k)
+        gs, capture = _native_decide(cfg, table, params, plan, gs, obs, p_true, r_true, p_prev, k)
         if trace is not None:
             trace.append({"obs": obs, "gs": jax.tree.map(np.asarray, gs), "p_true": np.asarray(p_true)})
         active = active | np.asarray(capture)

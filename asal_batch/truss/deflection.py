@@ -267,3 +267,68 @@ def step_deflection(truss, install: int, installed: list[int], present_nodes: li
     nodes[present_nodes] = u_g
     return StepDeflection(install, tuple(rec.node for rec in receptacles), grav, tgrav, infl, comp,
                           nodes, tuple(present_nodes))
+
+
+@dataclasses.dataclass(frozen=True)
+class PivotCompliance:
+    """A receptacle's compliance as a pivot about its most firmly held neighbour.
+
+    Attributes:
+        node: The pivot's node (the installed neighbour that sags least).
+        pivot: Pivot position, base frame [m].
+        axes: Rows: the two hinge axes and the arm direction (pivot to groove).
+        stiffness: Hinge stiffness about each hinge axis [N m/rad] and slide
+            stiffness along the arm [N/m] from the frame model's compliance at
+            the groove; ``inf`` where the model finds no compliance.
+    """
+
+    node: int
+    pivot: np.ndarray
+    axes: np.ndarray
+    stiffness: np.ndarray
+
+
+def pivot_compliance(truss, install, k: int, gravity_scale: float = 0.0) -> PivotCompliance | None:
+    """Model receptacle ``k`` of an install as a compliant pivot (a sweeping arc).
+
+    Two hinges at the pivot, normal to the arm (the first also normal to gravity),
+    and a slide along the arm carry the frame model's compliance in the arc's two
+    tangent directions and along the arm.
+
+    Args:
+        truss: The truss.
+        install: A resolved :class:`~asal_batch.truss.script.Install`.
+        k: Index into ``install.receptacle_nodes``.
+        gravity_scale: Puts the pivot at its sagged position at this scale.
+
+    Returns:
+        The :class:`PivotCompliance`, or None when the receptacle's node has no
+        installed neighbour or no compliance (a base node).
+    """
+    node = install.receptacle_nodes[k]
+    defl = install.deflection
+    neigh = []
+    for sid in install.preinstalled:
+        st = truss.struts[sid]
+        if node in (st.node_a, st.node_b):
+            other = st.node_b if st.node_a == node else st.node_a
+            neigh.append((float(np.linalg.norm(defl.nodes_gravity[other, :3])), other))
+    comp = defl.compliance[k]
+    if not neigh or np.trace(comp) <= 1e-10:
+        return None
+    pnode = min(neigh)[1]
+    pivot = truss.node_pos[pnode] + gravity_scale * defl.nodes_gravity[pnode, :3]
+    arm = truss.receptacle(install.strut, node).groove_centre - pivot
+    R = float(np.linalg.norm(arm))
+    rhat = arm / R
+    e1 = np.cross(rhat, [0.0, 0.0, -1.0])
+    if np.linalg.norm(e1) < 1e-6:  # a vertical arm: any horizontal hinge
+        e1 = np.cross(rhat, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(e1, rhat)
+    stiffness = np.full(3, np.inf)
+    for j, (direction, scale) in enumerate(((np.cross(e1, rhat), R), (np.cross(e2, rhat), R), (rhat, 1.0))):
+        c = float(direction @ comp @ direction)
+        if c > 1e-12:
+            stiffness[j] = scale**2 / c
+    return PivotCompliance(node=pnode, pivot=pivot, axes=np.stack([e1, e2, rhat]), stiffness=stiffness)
