@@ -33,6 +33,10 @@ SCENARIO_CODE = {Scenario.SINGLE: 0, Scenario.DIRECT: 1, Scenario.GREATER: 2, Sc
 SCENARIO_NAMES = ("single", "direct", "greater", "less")
 #: Obstacle capsules kept per install (the pre-installed struts at both nodes).
 MAX_OBSTACLES = 12
+#: Allowed VAP ranges [in]. choice: from one incremental step beyond pose E (5.75 in)
+#: to the range from which the tracking approach (0.5 in per image) plus a full
+#: target search still fits the controller's tick budget (procedure.APPROACH_TICKS).
+VAP_RANGE_LIMITS_IN = (7.75, 16.0)
 #: Stiffness standing for a rigidly held receptacle (a base node) [N m/rad or N/m].
 RIGID_STIFFNESS = 1.0e6
 
@@ -74,6 +78,7 @@ class EpisodeConfig:
     # --- procedure -----------------------------------------------------------------
     approach: str = "incremental"  # paper §5.1; "tracking" is the §9 proposal
     approach_step_in: float = 2.0  # choice: range closed per incremental step
+    vap_range_in: float = C.VAP_RANGE_IN  # paper §5.1, fig. 18: the VAP 12 in from the targets
     search_roll_step_deg: float = C.SEARCH_ROLL_STEP_DEG  # paper §7
     search_roll_limit_deg: float = C.SEARCH_ROLL_LIMIT_DEG  # paper §7
     search_yaw_step_deg: float = C.SEARCH_YAW_STEP_DEG  # paper §7
@@ -165,6 +170,10 @@ def _check_config(cfg: EpisodeConfig) -> None:
                  "capture_margin_z_in", "search_roll_step_deg", "search_yaw_step_deg"):
         if getattr(cfg, name) <= 0:
             raise ValueError(f"{name} = {getattr(cfg, name)!r} must be > 0")
+    lo, hi = VAP_RANGE_LIMITS_IN
+    if not lo <= cfg.vap_range_in <= hi:
+        raise ValueError(f"vap_range_in = {cfg.vap_range_in!r} must be from {lo} to {hi} in (pose E is "
+                         f"{C.POSE_E_RANGE_IN} in; the approach tick budget ends the range at {hi} in)")
     if int(cfg.max_attempts) != cfg.max_attempts or not 1 <= cfg.max_attempts <= 5:
         raise ValueError(f"max_attempts = {cfg.max_attempts!r} must be an integer from 1 to 5")
 

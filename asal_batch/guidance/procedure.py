@@ -37,6 +37,13 @@ GRASP_SLOTS = 9
 #: Range closed per image in the tracking approach [in]. choice: images at video
 #: rate while the robot moves; 0.5 in keeps the tick budget.
 TRACKING_STEP_IN = 0.5
+#: Gain of the force-torque roll relief (paper §5.2 gives no number): the wrist rolls by
+#: this fraction of the twist q = -tau / k the sensor reports. choice: 1, roll by the
+#: whole twist. With 0.5 the greater sequence kept a 0.3 to 0.59 in Z bias at the
+#: fixed receptacle (installs 8-76, 16 episodes each), because the pull's second half
+#: twists the end-effector again after the halfway relief; with 1 the bias is within
+#: 0.05 in, and without relief the fixed end misses Z (the paper's fig. 19 hazard).
+RELIEF_GAIN = 1.0
 #: Error of the operator's graphic overlay on the digitised image, per axis [in]. choice.
 OPERATOR_OVERLAY_SIGMA_IN = 0.05
 
@@ -230,165 +237,253 @@ def _image_side(cfg, nparams, intr, params, row, key, p_true, r_true, side, inte
     return sel, own
 
 
-def approach(cfg, nparams, row, params):
-    """Vision-guided approach VAP -> pose E with the target search (one episode).
+class ApproachConsts(NamedTuple):
+    """Per-episode constants of the approach, derived from the configuration."""
 
-    Returns:
-        The final :class:`ApproachState`.
-    """
-    base_intr = cam_model.intrinsics(C.DEFAULT_LENS)
-    intr = base_intr._replace(f_px=cfg.f_px)
+    intr: cam_model.CameraIntrinsics
+    n_search: jnp.ndarray
+    step: jnp.ndarray
+    image_time: jnp.ndarray
+    e_range: float
+    depth: float
+    offset_gt: jnp.ndarray
+    blurred: noise_model.NoiseModelParams
+    two: jnp.ndarray
+
+
+class TickPose(NamedTuple):
+    """Where the robot really is for one approach image, and that image's lights."""
+
+    r_cmd: jnp.ndarray
+    p_true: jnp.ndarray
+    r_true: jnp.ndarray
+    at_vap: jnp.ndarray
+    intensity: jnp.ndarray
+    k_img: jnp.ndarray
+    k_op: jnp.ndarray
+
+
+def approach_consts(cfg, nparams, row) -> ApproachConsts:
+    """The approach's constants for one install row and study point."""
+    intr = cam_model.intrinsics(C.DEFAULT_LENS)._replace(f_px=cfg.f_px)
     _, _, n_search = search_step(cfg, jnp.zeros((), jnp.int32))
-    vap = row.vap
-    pitch0 = aim(C.VAP_RANGE_IN * IN)
-    r_base0 = vap[:3, :3] @ pitch_up(-pitch0)
     # Tracking (paper §9): images processed while moving, in small steps, blurred.
     step = jnp.where(cfg.tracking, TRACKING_STEP_IN, cfg.approach_step_in) * IN
     blur = jnp.where(cfg.tracking, cfg.tracking_blur, 1.0)
-    image_time = jnp.where(cfg.tracking, 0.0, cfg.image_time)
-    e_range = C.POSE_E_RANGE_IN * IN
-    depth = C.APPROACH_DEPTH_IN * IN
-    offset_gt = row.groove - row.target[:, 0]  # target -> groove, nominal rigid offset
     blurred = nparams.replace(pixel_sigma_px=nparams.pixel_sigma_px * blur,
                               pixel_sigma_range_px=nparams.pixel_sigma_range_px * blur)
-    two = row.has_rec[0] & row.has_rec[1]
+    return ApproachConsts(
+        intr=intr, n_search=n_search, step=step, image_time=jnp.where(cfg.tracking, 0.0, cfg.image_time),
+        e_range=C.POSE_E_RANGE_IN * IN, depth=C.APPROACH_DEPTH_IN * IN,
+        offset_gt=row.groove - row.target[:, 0],  # target -> groove, nominal rigid offset
+        blurred=blurred, two=row.has_rec[0] & row.has_rec[1])
 
-    def tick(st: ApproachState, key):
-        k_move, k_img, k_op = jax.random.split(key, 3)
-        r_cmd = st.r_base @ pitch_up(aim(st.range_m))
-        p_true, r_true = robot_true_pose(params, st.p_cmd, r_cmd, k_move, cfg.robot_move_sigma)
-        # The VAP is reached by the planned gross motion, with its own arrival error.
-        at_vap = st.tick == 0
-        p_true = p_true + jnp.where(at_vap, params.vap_error[:3], 0.0)
-        r_true = jnp.where(at_vap, rotvec(params.vap_error[3:]) @ r_true, r_true)
-        intensity = jnp.where(cfg.variable_lighting, noise_model.variable_intensity(st.range_m),
-                              cfg.fixed_intensity) * params.intensity_scale
-        sels, owns = jax.vmap(lambda s, k: _image_side(cfg, blurred, intr, params, row, k, p_true, r_true, s,
-                                                       intensity))(jnp.arange(2), jax.random.split(k_img, 2))
-        active = st.mode <= 1
-        searching = st.mode == 1
-        look = row.has_rec & active & jnp.where(searching, jnp.arange(2) == st.search_side, True)
-        found = sels.found & look
-        # Estimates: camera frame -> tool frame (nominal mount) -> install frame (commanded pose).
-        tool = jnp.einsum("ij,sj->si", jnp.asarray(CAM_ROT), sels.obs.position) + jnp.asarray(CAM_POS)
-        tgt_est = st.p_cmd + tool @ r_cmd.T
-        groove_est = tgt_est + offset_gt
-        wrong_now = sels.index == 1
-        est = jnp.where(found[:, None], groove_est, st.est)
-        have = st.have | found
-        wrong = jnp.where(found, wrong_now, st.wrong)
-        # Statistics of the estimator (own target, whenever it was detected).
-        own_ok = owns.detected & look
-        err_tool = (owns.position - owns.true_position) @ CAM_ROT.T  # camera -> tool axes
-        within = (jnp.abs(err_tool) <= 0.25 * IN) & own_ok[:, None]
-        ang_bad = (jnp.abs(jnp.degrees(noise_model._wrap(owns.angles - owns.true_angles))) > 5.0)[:, 1:].any(-1) & own_ok
-        rng = jnp.linalg.norm(owns.true_position, axis=-1)
-        miss = owns.in_view & ~owns.detected & look
-        st = st._replace(
-            n_images=st.n_images + jnp.sum(own_ok), n_within=st.n_within + jnp.sum(within, axis=0),
-            n_angle_bad=st.n_angle_bad + jnp.sum(ang_bad), n_in_view=st.n_in_view + jnp.sum(owns.in_view & look),
-            id_fail_near=st.id_fail_near + jnp.sum(miss & (rng < 8 * IN)),
-            id_fail_far=st.id_fail_far + jnp.sum(miss & (rng >= 8 * IN)))
-        n_have = jnp.sum(have & row.has_rec)
-        n_expected = jnp.sum(row.has_rec)
-        # --- operator at the VAP: one of two expected targets located (paper §7) ------
-        confirm = at_vap & two & (n_have == 1)
-        caught = confirm & jnp.any(wrong & have) & (params.operator_u[0] < cfg.operator_confirm_catch)
-        # A caught wrong target is dropped; the operator's overlay re-identifies it below.
-        have = jnp.where(caught, have & ~wrong, have)
-        # --- nothing located: remote manual mode, operator overlay on the image (§6) ----
-        none = active & (n_have == 0) & ~searching
-        overlay_ok = owns.in_view & row.has_rec
-        # At pose E the targets are processed a final time and stored (paper §5.1): a
-        # target not identified in that image is placed by the operator's overlay.
-        at_e = active & ~searching & (st.range_m <= e_range + 1e-6)
-        stale = at_e & row.has_rec & ~found
-        manual = none | caught | stale
-        # The overlay is placed on the camera image: a measurement in the camera frame
-        # like the pose estimator's, converted the same way (paper §6).
-        op_cam = owns.true_position + OPERATOR_OVERLAY_SIGMA_IN * IN * jax.random.normal(k_op, (2, 3))
-        op_tool = jnp.einsum("ij,sj->si", jnp.asarray(CAM_ROT), op_cam) + jnp.asarray(CAM_POS)
-        manual_est = st.p_cmd + op_tool @ r_cmd.T + offset_gt
-        placed = (manual & overlay_ok & (row.has_rec & (~found | caught)))
-        est = jnp.where(placed[:, None], manual_est, est)
-        have = jnp.where(stale, placed, have)
-        have = jnp.where(manual & ~stale, have | overlay_ok, have)
-        wrong = jnp.where(placed, False, wrong)
-        n_have = jnp.sum(have & row.has_rec)
-        fail_nf = (jnp.any(manual) & (n_have == 0)) | jnp.any(stale & ~placed)
-        # --- search for a missing second target (paper §7) ----------------------------
-        start_search = active & ~searching & two & (n_have == 1)
-        missing = jnp.argmin(have.astype(jnp.int32))
-        search_done = searching & have[st.search_side]
-        search_out = searching & ~have[st.search_side] & (st.search_k >= n_search)
-        # --- alignment (paper §4) -----------------------------------------------------------
-        g = est
-        d = g[0] - g[1]
-        sep = jnp.linalg.norm(d) + 1e-9
-        d_tool = st.r_base.T @ d
-        yaw = jnp.arctan2(-d_tool[0], sep)
-        roll = jnp.arctan2(d_tool[2], sep)
-        both = have[0] & have[1]
-        r_goal = jnp.where(both, st.r_base @ rot_z(yaw) @ rot_x(roll), st.r_base)
-        s_one = jnp.argmax(have.astype(jnp.int32))
-        centre_one = g[s_one] - SIDE_SIGN[s_one] * H * st.r_base[:, 1]
-        centre = jnp.where(both, 0.5 * (g[0] + g[1]), centre_one)
-        # --- moves ---------------------------------------------------------------------------
-        reached = active & ~searching & (st.range_m <= e_range + 1e-6) & (n_have == n_expected) & ~fail_nf
-        reached = reached | (active & ~searching & ~two & (st.range_m <= e_range + 1e-6) & (n_have >= 1))
-        advance = active & ~reached & ~fail_nf & ~start_search & ~searching
-        advance = advance | search_done
-        r_next = jnp.maximum(e_range, st.range_m - step)
-        p_adv = centre - r_next * r_goal[:, 0] - depth * r_goal[:, 2]
-        # Search pose k: roll (about X) and yaw outward (about Z) about the located end.
-        k = jnp.minimum(st.search_k, n_search - 1)
-        s_loc = 1 - st.search_side
-        roll_k, yaw_k, _ = search_step(cfg, k)
-        yaw_k = yaw_k * SIDE_SIGN[st.search_side]
-        end_loc = st.p_cmd + st.r_base[:, 1] * SIDE_SIGN[s_loc] * H
-        rs = st.r_base @ rot_z(yaw_k) @ rot_x(roll_k)
-        p_search = end_loc + rs @ (-SIDE_SIGN[s_loc] * H * jnp.array([0.0, 1.0, 0.0]))
-        # The search starts with the located end over its target: centre from that one target.
-        search_base_p = centre_one - st.range_m * st.r_base[:, 0] - depth * st.r_base[:, 2]
-        p_cmd = jnp.where(advance, p_adv, st.p_cmd)
-        r_base = jnp.where(advance, r_goal, st.r_base)
-        range_m = jnp.where(advance, r_next, st.range_m)
-        p_cmd = jnp.where(start_search, search_base_p, p_cmd)
-        p_cmd = jnp.where(searching & ~search_done, p_search, p_cmd)
-        r_base = jnp.where(searching & ~search_done, rs, r_base)
-        mode = st.mode
-        mode = jnp.where(start_search, 1, mode)
-        mode = jnp.where(search_done, 0, mode)
-        mode = jnp.where(reached, 2, mode)
-        mode = jnp.where(fail_nf | search_out, 3, mode)
-        failure = jnp.where(fail_nf | search_out, int(Failure.TARGET_NOT_FOUND), st.failure)
-        moved = advance | start_search | (searching & ~search_done)
-        dist = jnp.linalg.norm(p_cmd - st.p_cmd)
-        hit = collides(p_true, r_true, row.obstacles, row.obstacle_ok) & active
-        robot_time = st.robot_time + jnp.where(active, image_time, 0.0) + jnp.where(moved, dist / cfg.speed, 0.0) \
-            + cfg.operator_time * (confirm.astype(jnp.float32) + jnp.any(placed).astype(jnp.float32))
-        return st._replace(
-            p_cmd=p_cmd, r_base=r_base, range_m=range_m, mode=mode, est=est, have=have, wrong=wrong,
-            search_side=jnp.where(start_search, missing, st.search_side),
-            search_k=jnp.where(searching, st.search_k + 1, jnp.where(start_search, 0, st.search_k)),
-            failure=failure, tick=st.tick + 1,
-            approach_steps=st.approach_steps + advance.astype(jnp.int32),
-            search_steps=st.search_steps + (searching & ~search_done).astype(jnp.int32),
-            n_confirm=st.n_confirm + confirm.astype(jnp.int32),
-            n_manual_id=st.n_manual_id + jnp.sum(placed).astype(jnp.int32),
-            robot_time=robot_time, needed_search=st.needed_search | start_search,
-            collided=st.collided | hit), None
 
+def approach_init(cfg, row) -> ApproachState:
+    """The controller at the VAP, before the first image."""
+    vap = row.vap
+    r_base0 = vap[:3, :3] @ pitch_up(-aim(C.VAP_RANGE_IN * IN))
+    # A VAP placed nearer or farther (a study factor) slides along the approach axis.
+    vap_range = cfg.vap_range_in * IN
+    p_vap = vap[:3, 3] - (vap_range - C.VAP_RANGE_IN * IN) * r_base0[:, 0]
     z = jnp.zeros((), jnp.int32)
     f0 = jnp.zeros((), jnp.float32)
-    st0 = ApproachState(
-        p_cmd=vap[:3, 3], r_base=r_base0, range_m=jnp.asarray(C.VAP_RANGE_IN * IN, jnp.float32), mode=z,
+    return ApproachState(
+        p_cmd=p_vap, r_base=r_base0, range_m=jnp.asarray(vap_range, jnp.float32), mode=z,
         est=jnp.zeros((2, 3)), have=jnp.zeros(2, bool), wrong=jnp.zeros(2, bool), search_side=z, search_k=z,
         failure=z, tick=z, approach_steps=z, search_steps=z, n_confirm=z, n_manual_id=z, robot_time=f0,
         needed_search=jnp.zeros((), bool), n_images=z, n_within=jnp.zeros(3, jnp.int32), n_angle_bad=z,
         id_fail_near=z, id_fail_far=z, n_in_view=z, collided=jnp.zeros((), bool))
-    keys = jax.random.split(jax.random.fold_in(params.key, 11), APPROACH_TICKS)
-    st, _ = jax.lax.scan(tick, st0, keys)
+
+
+def approach_keys(params):
+    """The PRNG keys of the approach ticks, (APPROACH_TICKS, 2)."""
+    return jax.random.split(jax.random.fold_in(params.key, 11), APPROACH_TICKS)
+
+
+def approach_active(st: ApproachState):
+    """Whether the approach still takes images (not at pose E, not failed)."""
+    return st.mode <= 1
+
+
+def tick_pose(cfg, params, st: ApproachState, key) -> TickPose:
+    """The commanded pose of this tick, where the robot really puts the tool, the lights."""
+    k_move, k_img, k_op = jax.random.split(key, 3)
+    r_cmd = st.r_base @ pitch_up(aim(st.range_m))
+    p_true, r_true = robot_true_pose(params, st.p_cmd, r_cmd, k_move, cfg.robot_move_sigma)
+    # The VAP is reached by the planned gross motion, with its own arrival error.
+    at_vap = st.tick == 0
+    p_true = p_true + jnp.where(at_vap, params.vap_error[:3], 0.0)
+    r_true = jnp.where(at_vap, rotvec(params.vap_error[3:]) @ r_true, r_true)
+    intensity = jnp.where(cfg.variable_lighting, noise_model.variable_intensity(st.range_m),
+                          cfg.fixed_intensity) * params.intensity_scale
+    return TickPose(r_cmd=r_cmd, p_true=p_true, r_true=r_true, at_vap=at_vap, intensity=intensity,
+                    k_img=k_img, k_op=k_op)
+
+
+def noise_sense(cfg, consts: ApproachConsts, params, row, pose: TickPose):
+    """Both cameras' images through the statistical camera model (the batch sensor).
+
+    Returns:
+        ``(selections, own_observations)``, each with a leading side axis of 2:
+        what identification chose, and the observation of the own target.
+    """
+    return jax.vmap(lambda s, k: _image_side(cfg, consts.blurred, consts.intr, params, row, k, pose.p_true,
+                                             pose.r_true, s, pose.intensity))(
+        jnp.arange(2), jax.random.split(pose.k_img, 2))
+
+
+def tick_decide(cfg, consts: ApproachConsts, params, row, st: ApproachState, pose: TickPose, sels, owns):
+    """The controller's step after one image pair: estimates, operator, search, next move.
+
+    Reads only what the sensors report (``sels``: identification and the pose
+    estimate of the chosen target; the truth in ``owns`` feeds the statistics
+    columns, the operator's overlay and the collision bookkeeping).
+
+    Returns:
+        The next :class:`ApproachState`.
+    """
+    _, n_search, step, image_time, e_range, depth, offset_gt, _, two = consts
+    r_cmd, p_true, r_true, at_vap, _, _, k_op = pose
+    active = st.mode <= 1
+    searching = st.mode == 1
+    look = row.has_rec & active & jnp.where(searching, jnp.arange(2) == st.search_side, True)
+    found = sels.found & look
+    # Estimates: camera frame -> tool frame (nominal mount) -> install frame (commanded pose).
+    tool = jnp.einsum("ij,sj->si", jnp.asarray(CAM_ROT), sels.obs.position) + jnp.asarray(CAM_POS)
+    tgt_est = st.p_cmd + tool @ r_cmd.T
+    groove_est = tgt_est + offset_gt
+    wrong_now = sels.index == 1
+    est = jnp.where(found[:, None], groove_est, st.est)
+    have = st.have | found
+    wrong = jnp.where(found, wrong_now, st.wrong)
+    # Statistics of the estimator (own target, whenever it was detected).
+    own_ok = owns.detected & look
+    err_tool = (owns.position - owns.true_position) @ CAM_ROT.T  # camera -> tool axes
+    within = (jnp.abs(err_tool) <= 0.25 * IN) & own_ok[:, None]
+    ang_bad = (jnp.abs(jnp.degrees(noise_model._wrap(owns.angles - owns.true_angles))) > 5.0)[:, 1:].any(-1) & own_ok
+    rng = jnp.linalg.norm(owns.true_position, axis=-1)
+    miss = owns.in_view & ~owns.detected & look
+    st = st._replace(
+        n_images=st.n_images + jnp.sum(own_ok), n_within=st.n_within + jnp.sum(within, axis=0),
+        n_angle_bad=st.n_angle_bad + jnp.sum(ang_bad), n_in_view=st.n_in_view + jnp.sum(owns.in_view & look),
+        id_fail_near=st.id_fail_near + jnp.sum(miss & (rng < 8 * IN)),
+        id_fail_far=st.id_fail_far + jnp.sum(miss & (rng >= 8 * IN)))
+    n_have = jnp.sum(have & row.has_rec)
+    n_expected = jnp.sum(row.has_rec)
+    # --- operator at the VAP: one of two expected targets located (paper §7) ------
+    confirm = at_vap & two & (n_have == 1)
+    caught = confirm & jnp.any(wrong & have) & (params.operator_u[0] < cfg.operator_confirm_catch)
+    # A caught wrong target is dropped; the operator's overlay re-identifies it below.
+    have = jnp.where(caught, have & ~wrong, have)
+    # --- nothing located: remote manual mode, operator overlay on the image (§6) ----
+    none = active & (n_have == 0) & ~searching
+    overlay_ok = owns.in_view & row.has_rec
+    # At pose E the targets are processed a final time and stored (paper §5.1): a
+    # target not identified in that image is placed by the operator's overlay.
+    at_e = active & ~searching & (st.range_m <= e_range + 1e-6)
+    stale = at_e & row.has_rec & ~found
+    manual = none | caught | stale
+    # The overlay is placed on the camera image: a measurement in the camera frame
+    # like the pose estimator's, converted the same way (paper §6).
+    op_cam = owns.true_position + OPERATOR_OVERLAY_SIGMA_IN * IN * jax.random.normal(k_op, (2, 3))
+    op_tool = jnp.einsum("ij,sj->si", jnp.asarray(CAM_ROT), op_cam) + jnp.asarray(CAM_POS)
+    manual_est = st.p_cmd + op_tool @ r_cmd.T + offset_gt
+    placed = (manual & overlay_ok & (row.has_rec & (~found | caught)))
+    est = jnp.where(placed[:, None], manual_est, est)
+    have = jnp.where(stale, placed, have)
+    have = jnp.where(manual & ~stale, have | overlay_ok, have)
+    wrong = jnp.where(placed, False, wrong)
+    n_have = jnp.sum(have & row.has_rec)
+    fail_nf = (jnp.any(manual) & (n_have == 0)) | jnp.any(stale & ~placed)
+    # --- search for a missing second target (paper §7) ----------------------------
+    start_search = active & ~searching & two & (n_have == 1)
+    missing = jnp.argmin(have.astype(jnp.int32))
+    search_done = searching & have[st.search_side]
+    search_out = searching & ~have[st.search_side] & (st.search_k >= n_search)
+    # --- alignment (paper §4) -----------------------------------------------------------
+    g = est
+    d = g[0] - g[1]
+    sep = jnp.linalg.norm(d) + 1e-9
+    d_tool = st.r_base.T @ d
+    yaw = jnp.arctan2(-d_tool[0], sep)
+    roll = jnp.arctan2(d_tool[2], sep)
+    both = have[0] & have[1]
+    r_goal = jnp.where(both, st.r_base @ rot_z(yaw) @ rot_x(roll), st.r_base)
+    s_one = jnp.argmax(have.astype(jnp.int32))
+    centre_one = g[s_one] - SIDE_SIGN[s_one] * H * st.r_base[:, 1]
+    centre = jnp.where(both, 0.5 * (g[0] + g[1]), centre_one)
+    # --- moves ---------------------------------------------------------------------------
+    reached = active & ~searching & (st.range_m <= e_range + 1e-6) & (n_have == n_expected) & ~fail_nf
+    reached = reached | (active & ~searching & ~two & (st.range_m <= e_range + 1e-6) & (n_have >= 1))
+    advance = active & ~reached & ~fail_nf & ~start_search & ~searching
+    advance = advance | search_done
+    r_next = jnp.maximum(e_range, st.range_m - step)
+    p_adv = centre - r_next * r_goal[:, 0] - depth * r_goal[:, 2]
+    # Search pose k: roll (about X) and yaw outward (about Z) about the located end.
+    k = jnp.minimum(st.search_k, n_search - 1)
+    s_loc = 1 - st.search_side
+    roll_k, yaw_k, _ = search_step(cfg, k)
+    yaw_k = yaw_k * SIDE_SIGN[st.search_side]
+    end_loc = st.p_cmd + st.r_base[:, 1] * SIDE_SIGN[s_loc] * H
+    rs = st.r_base @ rot_z(yaw_k) @ rot_x(roll_k)
+    p_search = end_loc + rs @ (-SIDE_SIGN[s_loc] * H * jnp.array([0.0, 1.0, 0.0]))
+    # The search starts with the located end over its target: centre from that one target.
+    search_base_p = centre_one - st.range_m * st.r_base[:, 0] - depth * st.r_base[:, 2]
+    p_cmd = jnp.where(advance, p_adv, st.p_cmd)
+    r_base = jnp.where(advance, r_goal, st.r_base)
+    range_m = jnp.where(advance, r_next, st.range_m)
+    p_cmd = jnp.where(start_search, search_base_p, p_cmd)
+    p_cmd = jnp.where(searching & ~search_done, p_search, p_cmd)
+    r_base = jnp.where(searching & ~search_done, rs, r_base)
+    mode = st.mode
+    mode = jnp.where(start_search, 1, mode)
+    mode = jnp.where(search_done, 0, mode)
+    mode = jnp.where(reached, 2, mode)
+    mode = jnp.where(fail_nf | search_out, 3, mode)
+    failure = jnp.where(fail_nf | search_out, int(Failure.TARGET_NOT_FOUND), st.failure)
+    moved = advance | start_search | (searching & ~search_done)
+    dist = jnp.linalg.norm(p_cmd - st.p_cmd)
+    hit = collides(p_true, r_true, row.obstacles, row.obstacle_ok) & active
+    robot_time = st.robot_time + jnp.where(active, image_time, 0.0) + jnp.where(moved, dist / cfg.speed, 0.0) \
+        + cfg.operator_time * (confirm.astype(jnp.float32) + jnp.any(placed).astype(jnp.float32))
+    return st._replace(
+        p_cmd=p_cmd, r_base=r_base, range_m=range_m, mode=mode, est=est, have=have, wrong=wrong,
+        search_side=jnp.where(start_search, missing, st.search_side),
+        search_k=jnp.where(searching, st.search_k + 1, jnp.where(start_search, 0, st.search_k)),
+        failure=failure, tick=st.tick + 1,
+        approach_steps=st.approach_steps + advance.astype(jnp.int32),
+        search_steps=st.search_steps + (searching & ~search_done).astype(jnp.int32),
+        n_confirm=st.n_confirm + confirm.astype(jnp.int32),
+        n_manual_id=st.n_manual_id + jnp.sum(placed).astype(jnp.int32),
+        robot_time=robot_time, needed_search=st.needed_search | start_search,
+        collided=st.collided | hit)
+
+
+def approach(cfg, nparams, row, params):
+    """Vision-guided approach VAP -> pose E with the target search (one episode).
+
+    Each tick: where the robot is (:func:`tick_pose`), what the cameras report
+    (:func:`noise_sense`, the statistical model; the rendered ``vision`` sensor
+    calls :func:`tick_pose` and :func:`tick_decide` around its own images), and
+    the controller's decision (:func:`tick_decide`).
+
+    Returns:
+        The final :class:`ApproachState`.
+    """
+    consts = approach_consts(cfg, nparams, row)
+
+    def tick(st: ApproachState, key):
+        pose = tick_pose(cfg, params, st, key)
+        sels, owns = noise_sense(cfg, consts, params, row, pose)
+        return tick_decide(cfg, consts, params, row, st, pose, sels, owns), None
+
+    st, _ = jax.lax.scan(tick, approach_init(cfg, row), approach_keys(params))
+    return approach_finish(st)
+
+
+def approach_finish(st: ApproachState) -> ApproachState:
+    """An approach still under way when the ticks ran out failed on the step limit."""
     failure = jnp.where((st.mode <= 1) & (st.failure == 0), int(Failure.STEP_LIMIT), st.failure)
     return st._replace(failure=failure)
 
@@ -547,12 +642,12 @@ def grasp_after_move(cfg, params, plan, row, gs: GraspState, sense, key):
     capture_err = jnp.where(closing[:, None], rel, gs.capture_err)
     # Roll relief with the wrist force-torque reading (paper §5.2).
     # The torque about X says how far the end-effector is twisted on the wrist
-    # (q = -tau / k, with the controller's nominal roll stiffness). Rolling the wrist
-    # about the free end by q / 2 moves the captured end by the twist and unloads it.
+    # (q = -tau / k, with the controller's nominal roll stiffness); the wrist is rolled
+    # about the free end by RELIEF_GAIN x q, so the wrist follows the end-effector.
     one_held = jnp.sum(gs.captured & row.has_rec) == 1
     relieve = (act == RELIEVE) & cfg.relieve_roll & one_held
     twist = -sense["torque"][0] / cfg.ee_roll_stiffness
-    roll_offset = gs.roll_offset + jnp.where(relieve, 0.5 * twist, 0.0)
+    roll_offset = gs.roll_offset + jnp.where(relieve, RELIEF_GAIN * twist, 0.0)
     captured = gs.captured | capture
     last = gs.slot >= GRASP_SLOTS - 1
     all_captured = jnp.all(captured | ~row.has_rec)
