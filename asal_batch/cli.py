@@ -183,6 +183,10 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run in the results directory: completed batches are kept "
                         "and skipped; refused if the study changed")
+    p.add_argument("--cluster", metavar="ADDRESS", default=None,
+                   help="run the batches on a Dask cluster: local (one worker process per core), local:N "
+                        "(N worker processes) or a scheduler address tcp://HOST:PORT; the results directory "
+                        "must be on a filesystem the workers share (see studies/README.md)")
 
 
 def _run_overrides(args: argparse.Namespace) -> dict:
@@ -399,15 +403,74 @@ def _open_store(out: str, study, batch: int, n_points: int, n_batches: int, n_po
     return store
 
 
-def _run_study(args: argparse.Namespace, state: dict) -> int:
-    import math
-    import time
+def _open_cluster(args: argparse.Namespace):
+    """The :class:`~asal_batch.study.distributed.StudyCluster` of ``--cluster``, or None.
 
-    from asal_batch.study.config import load_study, resolve_plan
-    from asal_batch.study.sweep import point_configs
+    The address is checked, and the scheduler reached (or the local workers
+    started), before the results directory is made or anything compiles.
+
+    Raises:
+        ClusterError: A bad or unreachable address (a ValueError: one error line).
+        ImportError: Dask distributed is not installed (the message says how).
+    """
+    text = getattr(args, "cluster", None)
+    if text is None:
+        return None
+    from asal_batch.study.distributed import StudyCluster, parse_cluster
+
+    return StudyCluster.connect(parse_cluster(text))
+
+
+def _run_on_cluster(cluster, study, store, batch: int, n_points: int, n_batches: int, bar, state, args) -> None:
+    """Run the batches the store lacks on the cluster; record each part as it arrives."""
+    from asal_batch.study.distributed import ClusterError, PartJob
+
+    state["done"] = sum(p["rows"] for p in store.manifest["parts"])
+    bar.update(state["done"])
+    missing = [(i, b) for i in range(n_points) for b in range(n_batches) if not store.has(i, b)]
+    # Workers see the results directory by its absolute path (a shared filesystem).
+    job = PartJob(study_toml=study.to_toml(), study_hash=store.manifest["study_hash"], batch_size=batch,
+                  root=os.path.abspath(state["out"]))
+
+    def on_part(meta: dict) -> None:
+        store.record_part(meta["point"], meta["batch"], meta)
+        state["done"] += meta["rows"]
+        bar.update(meta["rows"])
+
+    try:
+        cluster.run_parts(job, missing, on_part)
+    except ClusterError as exc:
+        if store.n_parts:
+            exc.args = (f"{exc}; {store.n_parts} of {n_points * n_batches} batches are kept in {state['out']}: "
+                        f"continue with {PROG} run {args.study} --resume --cluster {args.cluster}"
+                        + (f" --out {args.out}" if args.out else ""),)
+        raise
+
+
+def _run_study(args: argparse.Namespace, state: dict) -> int:
+    from asal_batch.study.config import load_study
 
     # Everything the run needs is checked here, before JAX compiles anything.
     study = load_study(args.study, _run_overrides(args))
+    try:
+        cluster = _open_cluster(args)
+    except ImportError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    try:
+        return _run_loaded_study(args, state, study, cluster)
+    finally:
+        if cluster is not None:
+            cluster.close()
+
+
+def _run_loaded_study(args: argparse.Namespace, state: dict, study, cluster) -> int:
+    import math
+    import time
+
+    from asal_batch.study.config import resolve_plan
+    from asal_batch.study.sweep import point_configs
+
     plan = study.plan()
     installs = study.install_numbers(plan)
     points = study.points()
@@ -431,10 +494,6 @@ def _run_study(args: argparse.Namespace, state: dict) -> int:
 
     import tqdm
 
-    # MJX prints "Failed to import warp" to stdout when it is imported without the
-    # optional warp package; stdout is for the summary (``run x.toml > summary.txt``).
-    with contextlib.redirect_stdout(sys.stderr):
-        from asal_batch.runner import Runner, run_episodes
     from asal_batch.study.store import load_results
 
     used = f" ({batch} used)" if batch < study.batch_size else ""
@@ -444,6 +503,8 @@ def _run_study(args: argparse.Namespace, state: dict) -> int:
     if resumed:
         print(f"{study.name}: resuming; {store.n_parts} of {len(points) * n_batches} batches already done",
               file=sys.stderr)
+    if cluster is not None:
+        print(f"{study.name}: running on {cluster.describe()}", file=sys.stderr)
     state["total"] = n_total
     # disable=None: the bar shows on a terminal and stays out of logs and pipes.
     bar = tqdm.tqdm(total=n_total, desc=study.name, unit="ep", file=sys.stderr, disable=None,
@@ -454,19 +515,26 @@ def _run_study(args: argparse.Namespace, state: dict) -> int:
     runners: dict[float, Any] = {}
     t0 = time.perf_counter()
     try:
-        for i, cfg in enumerate(configs):
-            point_plan = plan if cfg.gravity_scale == study.config.gravity_scale else \
-                resolve_plan(study.script, cfg.gravity_scale)
-            if cfg.gravity_scale not in runners:
-                runners[cfg.gravity_scale] = Runner(point_plan)
-            parts = _PartRunner(runners[cfg.gravity_scale], store, batch, n_point)
+        if cluster is not None:
+            _run_on_cluster(cluster, study, store, batch, len(points), n_batches, bar, state, args)
+        else:
+            # MJX prints "Failed to import warp" to stdout when it is imported without the
+            # optional warp package; stdout is for the summary (``run x.toml > summary.txt``).
+            with contextlib.redirect_stdout(sys.stderr):
+                from asal_batch.runner import Runner, run_episodes
+            for i, cfg in enumerate(configs):
+                point_plan = plan if cfg.gravity_scale == study.config.gravity_scale else \
+                    resolve_plan(study.script, cfg.gravity_scale)
+                if cfg.gravity_scale not in runners:
+                    runners[cfg.gravity_scale] = Runner(point_plan)
+                parts = _PartRunner(runners[cfg.gravity_scale], store, batch, n_point)
 
-            def progress(done: int, total: int, base: int = i * n_point) -> None:
-                state["done"] = base + done
-                bar.update(state["done"] - bar.n)
+                def progress(done: int, total: int, base: int = i * n_point) -> None:
+                    state["done"] = base + done
+                    bar.update(state["done"] - bar.n)
 
-            run_episodes(point_plan, cfg, installs, study.episodes, seed=study.seed, point=i,
-                         backend=study.backend, batch_size=batch, progress=progress, runner=parts)
+                run_episodes(point_plan, cfg, installs, study.episodes, seed=study.seed, point=i,
+                             backend=study.backend, batch_size=batch, progress=progress, runner=parts)
     finally:
         bar.close()
     wall = time.perf_counter() - t0
@@ -487,8 +555,26 @@ def _run_study(args: argparse.Namespace, state: dict) -> int:
     return 0
 
 
-#: The subcommands, in the order ``--help`` lists them. Later ones (``validate``,
-#: ``report``, ``replay``) are added here.
+# -- replay, validate, report ------------------------------------------------------------------
+# Their modules load on first use, so that ``--help`` and the other commands do not
+# import JAX, MuJoCo or matplotlib.
+
+def _lazy(module: str, add: str, run: str) -> tuple[Callable, Callable]:
+    def add_arguments(p: argparse.ArgumentParser) -> None:
+        getattr(importlib.import_module(module), add)(p)
+
+    def run_command(args: argparse.Namespace) -> int:
+        return getattr(importlib.import_module(module), run)(args)
+
+    return add_arguments, run_command
+
+
+_REPLAY = _lazy("asal_batch.replay", "add_replay_arguments", "run_replay")
+_VALIDATE = _lazy("asal_batch.validate", "add_validate_arguments", "run_validate")
+_REPORT = _lazy("asal_batch.study.report", "add_report_arguments", "run_report")
+
+
+#: The subcommands, in the order ``--help`` lists them.
 SUBCOMMANDS: dict[str, Subcommand] = {
     "truss": Subcommand(
         help="print the assembly script with the scenario of each install, or render a VAP view",
@@ -499,6 +585,21 @@ SUBCOMMANDS: dict[str, Subcommand] = {
         help="run a study file: episodes of the listed installs, outcome table and summary",
         add_arguments=_add_run_arguments,
         run=_run_run,
+    ),
+    "report": Subcommand(
+        help="analyse a results directory: tables, figures, paper comparison, sensitivity indices",
+        add_arguments=_REPORT[0],
+        run=_REPORT[1],
+    ),
+    "replay": Subcommand(
+        help="run one episode of a study again and write its camera images (PNG frames, GIF) and row",
+        add_arguments=_REPLAY[0],
+        run=_REPLAY[1],
+    ),
+    "validate": Subcommand(
+        help="validate and calibrate the statistical camera model against rendered images",
+        add_arguments=_VALIDATE[0],
+        run=_VALIDATE[1],
     ),
 }
 

@@ -24,6 +24,11 @@ from asal_batch.plants import grasp as G
 from asal_batch.sensing.noise import NoiseModelParams
 
 IN = C.INCH
+#: Camera sensors: the statistical model of the batch runs, and rendered images.
+SENSORS = ("noise", "vision")
+#: Grasp batch size of the rendered path (its episodes are padded to a multiple).
+#: choice: 64, the episodes one rendered batch holds (vision_episode.run_vision_episodes).
+VISION_GRASP_BATCH = 64
 
 
 @functools.lru_cache(maxsize=1)
@@ -60,7 +65,8 @@ class Runner:
         self.noise_params = noise_params or NoiseModelParams()
 
     def run_batch(self, cfg: EpisodeConfig, installs: np.ndarray, episodes: np.ndarray, seed: int,
-                  point: int = 0, backend: str = "mjx") -> pd.DataFrame:
+                  point: int = 0, backend: str = "mjx", sensor: str = "noise",
+                  vision_options: dict | None = None) -> pd.DataFrame:
         """Run one batch of episodes.
 
         Args:
@@ -70,12 +76,19 @@ class Runner:
             seed: Study seed.
             point: Study point index.
             backend: ``"mjx"`` or ``"mujoco"``.
+            sensor: ``"noise"`` (the statistical camera model, jitted over the batch)
+                or ``"vision"`` (rendered images through the OpenCV pipeline, one
+                episode at a time: :mod:`asal_batch.vision_episode`).
+            vision_options: Keyword arguments of
+                :func:`asal_batch.vision_episode.vision_approach_batch`.
 
         Returns:
             One outcome row per episode.
         """
         if backend not in ("mjx", "mujoco"):
             raise ValueError(f"backend {backend!r} is not one of 'mjx', 'mujoco'")
+        if sensor not in SENSORS:
+            raise ValueError(f"sensor {sensor!r} is not one of {list(SENSORS)}")
         fns = _compiled()
         knobs = cfg.knobs()
         installs = np.asarray(installs, np.int32)
@@ -85,13 +98,30 @@ class Runner:
                                    np.asarray(params.ee_roll_stiffness))
         jfields = {k: jnp.asarray(v) for k, v in fields.items()}
 
-        def attempt(p):
-            a = fns["approach"](self.table, knobs, self.noise_params, p)
-            if backend == "mjx":
-                g = fns["grasp_mjx"](self.table, knobs, p, a, jfields)
+        def attempt(p, k=0, sel=None):
+            f, jf = fields, jfields
+            if sel is not None:
+                # Only the episodes that need it (the rendered path runs one at a time).
+                p = jax.tree.map(lambda x: x[sel], p)
+                f = {key: v[sel] for key, v in fields.items()}
+                jf = {key: jnp.asarray(v) for key, v in f.items()}
+            n = int(np.asarray(p.install).shape[0])
+            if sensor == "vision":
+                from asal_batch.vision_episode import vision_approach_batch
+
+                a = vision_approach_batch(self, cfg, p, seed, point, attempt=k, **(vision_options or {}))
+                # The grasp plants are jitted per batch shape: pad to a fixed size so that
+                # every batch and retry subset of the rendered path shares one compile.
+                size = VISION_GRASP_BATCH * -(-n // VISION_GRASP_BATCH)
+                p, a, f = (_pad(x, size) for x in (p, a, f))
+                jf = {key: jnp.asarray(v) for key, v in f.items()}
             else:
-                g = G.run_grasp_native(knobs, self.table, p, a, fields)
-            return outcome_frame(self.table_np, p, a, g, seed, point)
+                a = fns["approach"](self.table, knobs, self.noise_params, p)
+            if backend == "mjx":
+                g = fns["grasp_mjx"](self.table, knobs, p, a, jf)
+            else:
+                g = G.run_grasp_native(knobs, self.table, p, a, f)
+            return outcome_frame(self.table_np, p, a, g, seed, point).iloc[:n].reset_index(drop=True)
 
         df = attempt(params)
         df["attempts"] = 1
@@ -102,16 +132,33 @@ class Runner:
             if not again.any():
                 break
             retry = params._replace(key=jax.vmap(lambda kk: jax.random.fold_in(kk, 1000 + k))(params.key))
-            df2 = attempt(retry)
+            # The jitted batch keeps its shape (one compile); the rendered path re-runs
+            # only the aborted episodes.
+            sel = np.nonzero(again)[0] if sensor == "vision" else None
+            df2 = attempt(retry, k, sel)
+            if sel is not None:
+                df2.index = df.index[sel]
+            else:
+                df2 = df2[again]
             carry = ["interventions_confirm", "interventions_manual_id", "interventions_assist",
                      "interventions_abort", "search_steps", "approach_steps", "robot_time_s"]
             back = cfg.vap_return_time
+            prev = df.loc[again]
             for c in carry:
-                df2[c] = df2[c] + df[c] + (back if c == "robot_time_s" else 0)
-            df2["attempts"] = df["attempts"] + 1
+                df2[c] = df2[c] + prev[c] + (back if c == "robot_time_s" else 0)
+            df2["attempts"] = prev["attempts"] + 1
             for c in df.columns:
-                df.loc[again, c] = df2.loc[again, c]
+                df.loc[again, c] = df2[c].values
         return df
+
+
+def _pad(tree, size: int):
+    """Pad every leaf's leading axis to ``size`` by repeating its last entry."""
+    def one(x):
+        x = np.asarray(x)
+        k = size - x.shape[0]
+        return x if k <= 0 else np.concatenate([x, np.repeat(x[-1:], k, axis=0)], axis=0)
+    return jax.tree.map(one, tree)
 
 
 def outcome_frame(table, params, ap, gs, seed, point) -> pd.DataFrame:
