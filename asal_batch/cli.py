@@ -604,17 +604,30 @@ SUBCOMMANDS: dict[str, Subcommand] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser with one sub-parser per entry of :data:`SUBCOMMANDS`."""
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser with one sub-parser per entry of :data:`SUBCOMMANDS`.
+
+    Args:
+        only: Build the arguments of this subcommand alone (the others are listed
+            with their help line): some subcommands' argument builders import
+            their module, and a command should not load what it does not use.
+            None builds every subcommand's arguments.
+    """
     parser = argparse.ArgumentParser(
         prog=PROG,
         description="Batched simulation of NASA Langley's ASAL vision-guided strut installation.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, cmd in SUBCOMMANDS.items():
         p = sub.add_parser(name, help=cmd.help, description=cmd.help)
-        cmd.add_arguments(p)
+        if only is None or name == only:
+            cmd.add_arguments(p)
         p.set_defaults(_run=cmd.run)
     return parser
+
+
+def _command_name(argv: Sequence[str]) -> str:
+    """The subcommand named in ``argv`` (its first word that is not an option), or ""."""
+    return next((a for a in argv if not a.startswith("-")), "")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -628,7 +641,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ``asal-batch: error: ...`` line on stderr), 1 when an optional component
         is unavailable or the reader of stdout went away.
     """
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(only=_command_name(argv))
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:

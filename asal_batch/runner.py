@@ -27,8 +27,8 @@ IN = C.INCH
 #: Camera sensors: the statistical model of the batch runs, and rendered images.
 SENSORS = ("noise", "vision")
 #: Grasp batch size of the rendered path (its episodes are padded to a multiple).
-#: choice: 64, the episodes one rendered batch holds (vision_episode.run_vision_episodes).
-VISION_GRASP_BATCH = 64
+#: choice: 16, the native-plant batch of tests/test_episodes.py, so a test session compiles it once.
+VISION_GRASP_BATCH = 16
 
 
 @functools.lru_cache(maxsize=1)
