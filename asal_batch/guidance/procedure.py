@@ -37,13 +37,19 @@ GRASP_SLOTS = 9
 #: Range closed per image in the tracking approach [in]. choice: images at video
 #: rate while the robot moves; 0.5 in keeps the tick budget.
 TRACKING_STEP_IN = 0.5
-#: Gain of the force-torque roll relief (paper §5.2 gives no number): the wrist rolls by
-#: this fraction of the twist q = -tau / k the sensor reports. choice: 1, roll by the
-#: whole twist. With 0.5 the greater sequence kept a 0.3 to 0.59 in Z bias at the
-#: fixed receptacle (installs 8-76, 16 episodes each), because the pull's second half
-#: twists the end-effector again after the halfway relief; with 1 the bias is within
-#: 0.05 in, and without relief the fixed end misses Z (the paper's fig. 19 hazard).
-RELIEF_GAIN = 1.0
+#: Gain of the force-torque roll relief (paper §5.2 gives no number): the wrist rolls
+#: about the free end by this fraction of the twist q = -tau / k the sensor reports.
+#: 0.5 unloads a captured end held by a stiff pivot: rolling about the free end moves
+#: the wrist centre by half of what it moves the captured end (and a softer pivot
+#: would want a little more).
+RELIEF_GAIN = 0.5
+#: The greater sequence's halfway relief (§5.2: "relieve loads induced by the
+#: translation") relieves the twist of the whole translation: the pull's second half
+#: twists the end-effector as much again, so the measured twist is doubled. choice,
+#: from a check on installs 8-76 (16 episodes each): relieving only the measured
+#: twist left a 0.3 to 0.59 in Z bias at the fixed receptacle when its fingers
+#: closed; the anticipating relief leaves 0.05 in; no relief misses Z (fig. 19).
+RELIEF_AHEAD_FACTOR = 2.0
 #: Error of the operator's graphic overlay on the digitised image, per axis [in]. choice.
 OPERATOR_OVERLAY_SIGMA_IN = 0.05
 
@@ -490,7 +496,7 @@ def approach_finish(st: ApproachState) -> ApproachState:
 
 # ----------------------------------------------------------------------------- grasp
 #: Slot actions.
-NONE, CLOSE_L, CLOSE_R, CLOSE_BOTH, RELIEVE = 0, 1, 2, 3, 4
+NONE, CLOSE_L, CLOSE_R, CLOSE_BOTH, RELIEVE, RELIEVE_AHEAD = 0, 1, 2, 3, 4, 5
 
 
 def grasp_plan(cfg, row, ap: ApproachState):
@@ -532,7 +538,7 @@ def grasp_plan(cfg, row, ap: ApproachState):
     close_m = jnp.where(m == 0, CLOSE_L, CLOSE_R)
     close_f = jnp.where(f == 0, CLOSE_L, CLOSE_R)
     greater = stack([(pose(mid - e * X - d * Z), NONE), (pose(c_m - e * X - d * Z), NONE), (pose(c_m - e * X), NONE),
-                     (pose(c_m), -1), (pose(c_m), RELIEVE), (pose(0.5 * (c_m + c_final)), RELIEVE),
+                     (pose(c_m), -1), (pose(c_m), RELIEVE), (pose(0.5 * (c_m + c_final)), RELIEVE_AHEAD),
                      (pose(c_final), -2), (pose(c_final), RELIEVE)])
     greater = (greater[0], greater[1], greater[2].at[3].set(close_m).at[6].set(close_f))
     # Separation less (fig. 22): seven maneuvers.
@@ -643,11 +649,12 @@ def grasp_after_move(cfg, params, plan, row, gs: GraspState, sense, key):
     # Roll relief with the wrist force-torque reading (paper §5.2).
     # The torque about X says how far the end-effector is twisted on the wrist
     # (q = -tau / k, with the controller's nominal roll stiffness); the wrist is rolled
-    # about the free end by RELIEF_GAIN x q, so the wrist follows the end-effector.
+    # about the free end by RELIEF_GAIN x q (twice that when relieving ahead).
     one_held = jnp.sum(gs.captured & row.has_rec) == 1
-    relieve = (act == RELIEVE) & cfg.relieve_roll & one_held
+    relieve = ((act == RELIEVE) | (act == RELIEVE_AHEAD)) & cfg.relieve_roll & one_held
     twist = -sense["torque"][0] / cfg.ee_roll_stiffness
-    roll_offset = gs.roll_offset + jnp.where(relieve, RELIEF_GAIN * twist, 0.0)
+    gain = RELIEF_GAIN * jnp.where(act == RELIEVE_AHEAD, RELIEF_AHEAD_FACTOR, 1.0)
+    roll_offset = gs.roll_offset + jnp.where(relieve, gain * twist, 0.0)
     captured = gs.captured | capture
     last = gs.slot >= GRASP_SLOTS - 1
     all_captured = jnp.all(captured | ~row.has_rec)
