@@ -664,6 +664,10 @@ def matched_comparison(out_dir, quick: bool = False, seed: int = 0, cfg=None, pl
                      f"| {'yes' if r.get('agree', False) else 'NO'} |")
     lines += ["", "Agree: each sensor's success rate lies inside the other's 95 % Wilson interval.", "",
               "Failure causes (episodes):", "", _md_table(causes.reset_index()), "",
+              "Operator interventions and robot time per installation (mean):", "",
+              _md_table(both.groupby("sensor")[["interventions_confirm", "interventions_manual_id",
+                                                "interventions_assist", "interventions_abort", "images",
+                                                "robot_time_s"]].mean().round(3).reset_index()), "",
               f"Same outcome in {100 * same:.1f} % of the {n} installation pairs. Capture error, vision minus noise, "
               f"per axis: mean |difference| X {np.nanmean(np.abs(diff[:, :2])):.3f}, "
               f"Y {np.nanmean(np.abs(diff[:, 2:4])):.3f}, Z {np.nanmean(np.abs(diff[:, 4:])):.3f} in.", ""]
