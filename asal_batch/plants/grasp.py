@@ -75,6 +75,17 @@ def _slot_controller(cfg, params, row, plan, gs, key):
     return p_cmd, r_cmd, p_true, r_true
 
 
+def _import_mjx():
+    """``mujoco.mjx``, imported with its "Failed to import warp" notice kept off stdout
+    (stdout carries the command line's tables)."""
+    import contextlib
+    import sys
+
+    with contextlib.redirect_stdout(sys.stderr):
+        from mujoco import mjx
+    return mjx
+
+
 def run_grasp_mjx(cfg, table, params, ap, fields, return_trace: bool = False):
     """Batched grasp sequences in MJX (call under jit).
 
@@ -89,8 +100,7 @@ def run_grasp_mjx(cfg, table, params, ap, fields, return_trace: bool = False):
         Batched final :class:`~asal_batch.guidance.procedure.GraspState`; with
         ``return_trace`` also the per-slot plant reports (for parity debugging).
     """
-    from mujoco import mjx
-
+    mjx = _import_mjx()
     mx = mjx.put_model(bm._template())
     batched = {k: fields[k] for k in bm.MODEL_FIELDS}
     in_axes = jax.tree.map(lambda _: None, mx).replace(**{k: 0 for k in bm.MODEL_FIELDS})

@@ -14,7 +14,10 @@ Every file is written to a temporary name in its directory and renamed with
 instant (``SIGKILL`` included), sees either the old file or the new one, never a
 half-written one. A part is written first and the manifest rewritten after it, so a
 part the manifest does not list (the run died between the two renames) is simply
-run again on resume and overwritten.
+run again on resume and overwritten. In a distributed run
+(:mod:`asal_batch.study.distributed`) the workers write the parts
+(:func:`write_part_file`) and the client alone rewrites the manifest
+(:meth:`ResultStore.record_part`): the manifest has one writer.
 
 Read a run's results with :func:`load_results` (one call; it checks the manifest).
 """
@@ -118,6 +121,28 @@ def part_name(point: int, batch: int) -> str:
     return f"p{point:05d}-b{batch:05d}.parquet"
 
 
+def write_part_file(root: str | os.PathLike, point: int, batch: int, df: pd.DataFrame) -> dict:
+    """Write the part file of one batch atomically, without touching the manifest.
+
+    :meth:`ResultStore.write_part` is this followed by :meth:`ResultStore.record_part`;
+    a distributed worker calls this alone and returns the entry to the client.
+
+    Args:
+        root: Results directory (its ``parts/`` must exist).
+        point: Study point index.
+        batch: Batch index within the point.
+        df: The batch's real rows (padding dropped).
+
+    Returns:
+        The manifest entry of the part: ``point``, ``batch``, ``file``, ``rows`` and
+        ``episodes`` (first and last episode index).
+    """
+    name = part_name(point, batch)
+    atomic_write(Path(root) / PARTS / name, lambda p: df.to_parquet(p, index=False))
+    return {"point": int(point), "batch": int(batch), "file": name, "rows": len(df),
+            "episodes": [int(df["episode"].min()), int(df["episode"].max())]}
+
+
 def is_empty_dir(path: str | os.PathLike) -> bool:
     """True when ``path`` does not exist or is a directory with nothing in it."""
     return not os.path.exists(path) or (os.path.isdir(path) and not os.listdir(path))
@@ -200,10 +225,34 @@ class ResultStore:
 
     def write_part(self, point: int, batch: int, df: pd.DataFrame) -> None:
         """Store the rows of one batch: part file first, then the manifest that lists it."""
-        name = part_name(point, batch)
-        atomic_write(self.root / PARTS / name, lambda p: df.to_parquet(p, index=False))
-        self._done[(point, batch)] = {"point": int(point), "batch": int(batch), "file": name, "rows": len(df),
-                                      "episodes": [int(df["episode"].min()), int(df["episode"].max())]}
+        self.record_part(point, batch, write_part_file(self.root, point, batch, df))
+
+    def record_part(self, point: int, batch: int, meta: dict) -> None:
+        """List a part file that is already in ``parts/`` in the manifest.
+
+        For a run whose parts are written by other processes (the workers of a
+        distributed run, :mod:`asal_batch.study.distributed`): each writes its part
+        with :func:`write_part_file` and hands back the entry, and this store, the
+        manifest's one writer, records it.
+
+        Args:
+            point: Study point index.
+            batch: Batch index within the point.
+            meta: The entry :func:`write_part_file` returned.
+
+        Raises:
+            StoreError: When the entry is of another part or outside the run's layout.
+                (The file itself is not looked up: on NFS a name another host just
+                created may be invisible here for a while.)
+        """
+        m = self.manifest
+        if not (0 <= point < m["points"] and 0 <= batch < m["batches_per_point"]):
+            raise StoreError(f"part (point {point}, batch {batch}) is outside this run "
+                             f"({m['points']} points x {m['batches_per_point']} batches)")
+        if (meta.get("point"), meta.get("batch"), meta.get("file")) != (point, batch, part_name(point, batch)):
+            raise StoreError(f"the entry {meta!r} is not of part (point {point}, batch {batch})")
+        self._done[(point, batch)] = {"point": int(point), "batch": int(batch), "file": meta["file"],
+                                      "rows": int(meta["rows"]), "episodes": [int(e) for e in meta["episodes"]]}
         self._write_manifest()
 
     def complete(self) -> bool:
