@@ -35,6 +35,7 @@ import functools
 import json
 import os
 import re
+import reprlib
 import tomllib
 import typing
 from pathlib import Path
@@ -72,6 +73,19 @@ OVERRIDE_FLAGS = {
     "batch_size": "--batch-size",
 }
 TABLES = ("study", "config", "sweep")
+#: Largest study file read: study files are a few kB of text; a bigger file (or a
+#: device such as /dev/zero) is a mistake, and reading it whole would fill memory.
+MAX_FILE_BYTES = 1 << 20
+#: Deepest dotted key or table header accepted (a study needs 2: [sweep.factors]).
+#: The TOML reader's memory grows with the square of the depth (a 100,000-level
+#: header takes tens of GB), so deeper keys are refused before it reads them.
+MAX_KEY_DEPTH = 32
+# Possessive quantifiers and the look-behind keep the search linear in the file size.
+_DEEP_KEY = re.compile(r"""(?<![A-Za-z0-9_-])(?:(?:[A-Za-z0-9_-]++|"[^"\n]*+"|'[^'\n]*+')[ \t]*+\.[ \t]*+)"""
+                       + f"{{{MAX_KEY_DEPTH},}}")
+#: Most episodes per study point: episode indices are 32-bit integers (the replay
+#: key is (seed, point, episode)).
+MAX_EPISODES_PER_POINT = 2**31 - 1
 
 
 class StudyError(ValueError):
@@ -178,6 +192,35 @@ def toml_value(value: Any) -> str:
     raise TypeError(f"no TOML literal for {value!r}")
 
 
+#: Short reprs for messages: a 10,000-item list or a 3,000-level nested table read
+#: from a file must not become a 60 kB message (or a RecursionError).
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxlist, _REPR.maxtuple, _REPR.maxdict = 3, 8, 8, 6
+_REPR.maxstring, _REPR.maxother, _REPR.maxlong = 80, 80, 40
+
+
+def _show(value: Any) -> str:
+    """``repr(value)`` for a message, shortened when the value is long or deeply nested."""
+    short = _REPR.repr(value)
+    # Nothing was cut: the plain repr is as short, and keeps a table's keys in file order.
+    return repr(value) if "..." not in short else short
+
+
+def _key(key: str) -> str:
+    """A key read from the file as a message shows it: bare when it is a plain
+    name, quoted otherwise (a quoted TOML key may hold a newline or be empty)."""
+    return key if re.fullmatch(r"[A-Za-z0-9_-]{1,80}", key) else _show(key)
+
+
+def _to_float(value: Any) -> float | None:
+    """``float(value)`` for a number that passed the type check, or ``None`` when
+    it is an integer too large for a float (TOML integers have no size limit)."""
+    try:
+        return float(value)
+    except OverflowError:
+        return None
+
+
 def _suggest(key: str, allowed) -> str:
     close = difflib.get_close_matches(key, list(allowed), n=1, cutoff=0.6)
     return f"did you mean {close[0]!r}?" if close else ""
@@ -251,11 +294,13 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
         The validated :class:`Study`.
 
     Raises:
-        StudyError: For a missing or unreadable file, a TOML syntax error (with the
-            line), an unknown table or key (with the closest valid key), a bad
+        StudyError: For a missing or unreadable file, a file over
+            :data:`MAX_FILE_BYTES` or nested deeper than :data:`MAX_KEY_DEPTH`, a
+            TOML syntax error (with the line), an unknown table or key (with the closest valid key), a bad
             ``[sweep]`` (see :func:`~asal_batch.study.sweep.parse_sweep`), a value of
             the wrong type or out of range, an installs spec the plan does not
-            have, a bad assembly script, or a configuration that
+            have (or more than :data:`MAX_EPISODES_PER_POINT` episodes a point), a
+            bad assembly script, or a configuration that
             :class:`~asal_batch.episode.EpisodeConfig` rejects (its message,
             prefixed ``[config]``).
     """
@@ -263,7 +308,19 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
     where = str(path)
     try:
         with open(path, "rb") as fh:
-            raw = tomllib.load(fh)
+            data = fh.read(MAX_FILE_BYTES + 1)
+        if len(data) > MAX_FILE_BYTES:
+            raise StudyError(f"study file {where} is larger than {MAX_FILE_BYTES // 1024} kB; "
+                             "a study file is a short TOML text (see studies/README.md)")
+        text = data.decode("utf-8")
+        deep = _DEEP_KEY.search(text)
+        if deep:
+            line = text.count("\n", 0, deep.start()) + 1
+            raise StudyError(f"{where}: line {line}: a dotted key or table header of more than "
+                             f"{MAX_KEY_DEPTH} levels; a study file needs at most 2 ([sweep.factors])")
+        raw = tomllib.loads(text)
+    except StudyError:
+        raise
     except FileNotFoundError:
         raise StudyError(f"study file {where} does not exist") from None
     except IsADirectoryError:
@@ -275,6 +332,11 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
         raise StudyError(f"{where}: invalid TOML: {exc}") from None
     except UnicodeDecodeError as exc:
         raise StudyError(f"{where}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
+    except RecursionError:
+        raise StudyError(f"{where}: invalid TOML: arrays or inline tables nested too deeply") from None
+    except ValueError as exc:
+        # The reader's own limits, e.g. an integer of more than 4300 digits.
+        raise StudyError(f"{where}: invalid TOML: {' '.join(str(exc).split())}") from None
 
     def fail(msg: str):
         raise StudyError(f"{where}: {msg}")
@@ -284,13 +346,14 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
         if table in TABLES and isinstance(value, dict):
             continue
         if table in TABLES:
-            fail(f"{table} = {value!r} must be a table: write [{table}] on its own line above its keys")
+            fail(f"{table} = {_show(value)} must be a table: write [{table}] on its own line above its keys")
         # A key written above the first table header lands at the top level.
         if table in STUDY_DEFAULTS:
             fail(f"key {table!r} is outside any table; put it under [study]")
         if table in cfg_types:
             fail(f"key {table!r} is outside any table; put it under [config]")
-        fail(_unknown(f"unknown table [{table}]", _suggest(table, TABLES), "the tables are [study], [config] and [sweep]"))
+        fail(_unknown(f"unknown table [{_key(table)}]", _suggest(table, TABLES),
+                      "the tables are [study], [config] and [sweep]"))
 
     study_raw = dict(raw.get("study", {}))
     config_raw = dict(raw.get("config", {}))
@@ -299,12 +362,12 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
             # A misplaced key is more likely than a typo when the name is exact elsewhere.
             hint = (f"{key!r} is an EpisodeConfig field: put it under [config]" if key in cfg_types
                     else _suggest(key, STUDY_DEFAULTS))
-            fail(_unknown(f"unknown key [study] {key}", hint, f"allowed keys: {', '.join(STUDY_DEFAULTS)}"))
+            fail(_unknown(f"unknown key [study] {_key(key)}", hint, f"allowed keys: {', '.join(STUDY_DEFAULTS)}"))
     for key in config_raw:
         if key not in cfg_types:
             hint = (f"{key!r} belongs under [study]" if key in STUDY_DEFAULTS
                     else _suggest(key, cfg_types))
-            fail(_unknown(f"unknown key [config] {key}: not an EpisodeConfig field", hint,
+            fail(_unknown(f"unknown key [config] {_key(key)}: not an EpisodeConfig field", hint,
                           "studies/README.md lists them all"))
 
     # Merge the overrides; remember which values came from where for the messages.
@@ -321,7 +384,7 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
 
     def bad(key: str, why: str):
         # An override's message does not start with the file name: the file is fine.
-        msg = f"{label(key)} {values[key]!r} {why}"
+        msg = f"{label(key)} {_show(values[key])} {why}"
         raise StudyError(msg if key in given else f"{where}: {msg}")
 
     # Types first, so the range checks below can compare numbers.
@@ -360,8 +423,10 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
         want = cfg_types[key]
         if want in _TYPE_WORDS and not _type_ok(v, want):
             default = _config_defaults()[key]
-            fail(f"[config] {key} = {v!r} must be {_TYPE_WORDS[want]} (default: {key} = {toml_value(default)})")
+            fail(f"[config] {key} = {_show(v)} must be {_TYPE_WORDS[want]} (default: {key} = {toml_value(default)})")
         # TOML "speed = 1" is an integer; keep float fields floats, as their defaults are.
+        if want is float and _to_float(v) is None:
+            fail(f"[config] {key} = {_show(v)} is too large: it must be a finite number")
         cfg_values[key] = float(v) if want is float else v
     try:
         config = EpisodeConfig(**cfg_values)
@@ -376,8 +441,12 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
 
     script = None
     if values["script"].strip():
-        script = (path.parent / values["script"]).resolve()
-        if not script.is_file():
+        try:
+            script = (path.parent / values["script"]).resolve()
+            is_file = script.is_file()
+        except (OSError, ValueError) as exc:  # a NUL byte, a name too long for the file system
+            bad("script", f"is not a usable file name ({getattr(exc, 'strerror', None) or exc})")
+        if not is_file:
             bad("script", f"is not a file (read relative to the study file: {script})")
 
     try:
@@ -392,16 +461,44 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
         spec = ",".join(str(n) for n in spec)
     spec = str(spec).strip() or "all"
     try:
-        if not plan.select(spec):
+        # The plan expands a range into a list: "1-99999999999" must fail before that.
+        outside = _install_outside(spec, len(plan))
+        if outside is not None:
+            raise ValueError(f"install {_show(outside)} in {_show(spec)} does not exist; "
+                             f"installs are 1..{len(plan)}")
+        selected = plan.select(spec)
+        if not selected:
             raise ValueError("it selects no install")
     except ValueError as exc:
         bad("installs", f"does not name installs of the plan: {exc}")
+    if len(selected) * values["episodes"] > MAX_EPISODES_PER_POINT:
+        bad("episodes", f"x {len(selected)} installs is more than {MAX_EPISODES_PER_POINT} episodes a study "
+                        "point (episode indices are 32-bit)")
 
     return Study(
         name=values["name"], description=values["description"], seed=values["seed"],
         episodes=values["episodes"], installs=spec, backend=values["backend"],
         batch_size=values["batch_size"], script=script, config=config, path=path,
         overrides=tuple((k, given[k]) for k in OVERRIDE_FLAGS if k in given), sweep=sweep)
+
+
+def _install_outside(spec: str, n: int) -> int | None:
+    """The first install number of a spec outside 1..n, or ``None``.
+
+    Only the numbers are looked at (as :meth:`AssemblyPlan.select` reads them);
+    malformed parts are left for ``select`` to name.
+    """
+    if spec.lower() == "all":
+        return None
+    for part in spec.split(","):
+        for token in part.split("-", 1) if "-" in part.strip() else [part]:
+            try:
+                number = int(token)
+            except ValueError:
+                continue
+            if not 1 <= number <= n:
+                return number
+    return None
 
 
 def config_field_docs() -> list[tuple[str, str, str]]:

@@ -98,7 +98,10 @@ def parse_sweep(raw: Any, base: EpisodeConfig, seed: int, where: str) -> Sweep:
         _TYPE_WORDS,
         StudyError,
         _config_types,
+        _key,
+        _show,
         _suggest,
+        _to_float,
         _type_ok,
         _unknown,
     )
@@ -110,20 +113,21 @@ def parse_sweep(raw: Any, base: EpisodeConfig, seed: int, where: str) -> Sweep:
         fail("must be a table: write [sweep] on its own line above its keys")
     for key in raw:
         if key not in SWEEP_KEYS:
-            fail(_unknown(f"unknown key {key}", _suggest(key, SWEEP_KEYS), f"allowed keys: {', '.join(SWEEP_KEYS)}"))
+            fail(_unknown(f"unknown key {_key(key)}", _suggest(key, SWEEP_KEYS),
+                          f"allowed keys: {', '.join(SWEEP_KEYS)}"))
     method = raw.get("method", "grid")
     if method not in METHODS:
-        fail(f"method = {method!r} is not a sweep method; choose one of {', '.join(repr(m) for m in METHODS)}")
+        fail(f"method = {_show(method)} is not a sweep method; choose one of {', '.join(repr(m) for m in METHODS)}")
     points = raw.get("points")
     if method == "grid":
         if points is not None:
-            fail(f"points = {points!r} is only for the sampled methods ({', '.join(SAMPLED)}); "
+            fail(f"points = {_show(points)} is only for the sampled methods ({', '.join(SAMPLED)}); "
                  "a grid runs every combination of the factor lists")
     else:
         if points is None:
             fail(f"points is missing: method = {method!r} needs the number of points to draw, e.g. points = 16")
         if isinstance(points, bool) or not isinstance(points, int) or not 1 <= points <= MAX_POINTS:
-            fail(f"points = {points!r} must be an integer from 1 to {MAX_POINTS}")
+            fail(f"points = {_show(points)} must be an integer from 1 to {MAX_POINTS}")
     factors_raw = raw.get("factors")
     if not isinstance(factors_raw, dict) or not factors_raw:
         fail("needs a [sweep.factors] table with at least one EpisodeConfig field, "
@@ -133,10 +137,10 @@ def parse_sweep(raw: Any, base: EpisodeConfig, seed: int, where: str) -> Sweep:
     factors = []
     for name, spec in factors_raw.items():
         if name not in types:
-            fail(_unknown(f"unknown factor {name}: not an EpisodeConfig field", _suggest(name, types),
+            fail(_unknown(f"unknown factor {_key(name)}: not an EpisodeConfig field", _suggest(name, types),
                           "studies/README.md lists them all"))
         want = types[name]
-        label = f"factors.{name} = {spec!r}"
+        label = f"factors.{name} = {_show(spec)}"
         if method == "grid":
             if not isinstance(spec, list):
                 fail(f"{label} must be a list of values for method = \"grid\", e.g. {name} = [..., ...]")
@@ -145,7 +149,9 @@ def parse_sweep(raw: Any, base: EpisodeConfig, seed: int, where: str) -> Sweep:
             values = []
             for v in spec:
                 if want in _TYPE_WORDS and not _type_ok(v, want):
-                    fail(f"{label}: value {v!r} must be {_TYPE_WORDS[want]}")
+                    fail(f"{label}: value {_show(v)} must be {_TYPE_WORDS[want]}")
+                if want is float and _to_float(v) is None:
+                    fail(f"{label}: value {_show(v)} is too large: it must be a finite number")
                 values.append(float(v) if want is float else v)
             if len(set(map(repr, values))) != len(values):
                 fail(f"{label} repeats a value; each grid value is one study point")
@@ -158,14 +164,15 @@ def parse_sweep(raw: Any, base: EpisodeConfig, seed: int, where: str) -> Sweep:
                      "only number fields can be sampled: use method = \"grid\" with a list")
             low, high = spec["low"], spec["high"]
             for k, v in (("low", low), ("high", high)):
-                if not _type_ok(v, float) or not math.isfinite(v):
-                    fail(f"{label}: {k} = {v!r} must be a finite number")
+                if not _type_ok(v, float) or _to_float(v) is None or not math.isfinite(v):
+                    fail(f"{label}: {k} = {_show(v)} must be a finite number")
             if low >= high:
                 fail(f"{label}: low must be less than high")
             factors.append((name, (float(low), float(high)) if want is float else (low, high)))
 
     sweep = Sweep(method=method, points=points if method != "grid" else None, factors=tuple(factors))
-    n = len(_raw_points(sweep, seed)) if method == "grid" else points
+    # Counted, not expanded: a grid of eight 10-value factors has 10**8 points.
+    n = math.prod(len(v) for _, v in sweep.factors) if method == "grid" else points
     if n > MAX_POINTS:
         fail(f"expands to {n} points, more than {MAX_POINTS}; reduce the factor lists")
     # Check every point (and, for ranges, both ends, which a sample may miss) against
@@ -186,7 +193,9 @@ def parse_sweep(raw: Any, base: EpisodeConfig, seed: int, where: str) -> Sweep:
 
 
 def _describe(over: dict) -> str:
-    return ", ".join(f"{k} = {v!r}" for k, v in over.items())
+    from asal_batch.study.config import _show
+
+    return ", ".join(f"{k} = {_show(v)}" for k, v in over.items())
 
 
 def _raw_points(sweep: Sweep, seed: int) -> list[dict]:
