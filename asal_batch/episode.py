@@ -33,6 +33,10 @@ SCENARIO_CODE = {Scenario.SINGLE: 0, Scenario.DIRECT: 1, Scenario.GREATER: 2, Sc
 SCENARIO_NAMES = ("single", "direct", "greater", "less")
 #: Obstacle capsules kept per install (the pre-installed struts at both nodes).
 MAX_OBSTACLES = 12
+#: Largest gravity scale [g]. choice: the deflection model is linear and its sag
+#: grows with the scale; beyond a few g the partly built truss would be far outside
+#: the capture zones anyway (the deflection study sweeps 0 to 1.5 g).
+GRAVITY_SCALE_MAX = 5.0
 #: Allowed VAP ranges [in]. choice: from one incremental step beyond pose E (5.75 in)
 #: to the range from which the tracking approach (0.5 in per image) plus a full
 #: target search still fits the controller's tick budget (procedure.APPROACH_TICKS).
@@ -170,6 +174,9 @@ def _check_config(cfg: EpisodeConfig) -> None:
                  "capture_margin_z_in", "search_roll_step_deg", "search_yaw_step_deg"):
         if getattr(cfg, name) <= 0:
             raise ValueError(f"{name} = {getattr(cfg, name)!r} must be > 0")
+    if cfg.gravity_scale > GRAVITY_SCALE_MAX:
+        raise ValueError(f"gravity_scale = {cfg.gravity_scale!r} must be at most {GRAVITY_SCALE_MAX} g "
+                         "(the frame model is linear; 0 is orbit, 1 the laboratory)")
     lo, hi = VAP_RANGE_LIMITS_IN
     if not lo <= cfg.vap_range_in <= hi:
         raise ValueError(f"vap_range_in = {cfg.vap_range_in!r} must be from {lo} to {hi} in (pose E is "
