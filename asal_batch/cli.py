@@ -183,6 +183,9 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run in the results directory: completed batches are kept "
                         "and skipped; refused if the study changed")
+    p.add_argument("--noise-params", metavar="FILE.json", default=None,
+                   help="camera-model parameters (e.g. noise_params.json from asal-batch validate) "
+                        "(overrides the file's noise_params)")
     p.add_argument("--cluster", metavar="ADDRESS", default=None,
                    help="run the batches on a Dask cluster: local (one worker process per core), local:N "
                         "(N worker processes) or a scheduler address tcp://HOST:PORT; the results directory "
@@ -194,6 +197,9 @@ def _run_overrides(args: argparse.Namespace) -> dict:
     from asal_batch.study.config import StudyError
 
     out = {"installs": args.installs, "backend": args.backend}
+    if getattr(args, "noise_params", None) is not None:
+        # Given on the command line: relative to the working directory, not the study file.
+        out["noise_params"] = os.path.abspath(args.noise_params) if args.noise_params.strip() else ""
     for key, flag in (("episodes", "--episodes"), ("seed", "--seed"), ("batch_size", "--batch-size")):
         text = getattr(args, key)
         if text is None:
@@ -526,7 +532,7 @@ def _run_loaded_study(args: argparse.Namespace, state: dict, study, cluster) -> 
                 point_plan = plan if cfg.gravity_scale == study.config.gravity_scale else \
                     resolve_plan(study.script, cfg.gravity_scale)
                 if cfg.gravity_scale not in runners:
-                    runners[cfg.gravity_scale] = Runner(point_plan)
+                    runners[cfg.gravity_scale] = Runner(point_plan, noise_params=study.camera_model())
                 parts = _PartRunner(runners[cfg.gravity_scale], store, batch, n_point)
 
                 def progress(done: int, total: int, base: int = i * n_point) -> None:

@@ -287,3 +287,33 @@ def test_readme_lists_every_config_key_with_its_default():
         rows = [ln for ln in readme.splitlines() if ln.startswith(f"| `{name}` |")]
         assert len(rows) == 1, name
         assert rows[0].split("|")[2].strip() == f"`{default}`", (name, default)
+
+
+def test_noise_params_file_is_checked_resolved_and_hashed(tmp_path):
+    """[study] noise_params: read relative to the study file, validated, written back
+    absolute, loaded as the camera model, and part of the study hash."""
+    from asal_batch.sensing.noise import NoiseModelParams
+    from asal_batch.study.config import StudyError, load_study
+    from asal_batch.study.store import study_hash
+
+    params = NoiseModelParams().replace(pixel_sigma_px=0.05)
+    params.save_json(tmp_path / "cal.json")
+    study_file = tmp_path / "s.toml"
+    study_file.write_text('[study]\ninstalls = "1-2"\nnoise_params = "cal.json"\n', encoding="utf-8")
+    study = load_study(study_file)
+    assert study.noise_params == (tmp_path / "cal.json").resolve()
+    assert study.camera_model().pixel_sigma_px == pytest.approx(0.05)
+    again = tmp_path / "again.toml"
+    again.write_text(study.to_toml(), encoding="utf-8")
+    assert load_study(again).noise_params == study.noise_params
+    h1 = study_hash(study, 8)
+    params.replace(pixel_sigma_px=0.07).save_json(tmp_path / "cal.json")
+    assert study_hash(load_study(study_file), 8) != h1
+    plain = tmp_path / "plain.toml"
+    plain.write_text('[study]\ninstalls = "1-2"\n', encoding="utf-8")
+    assert load_study(plain).noise_params is None and load_study(plain).camera_model() == NoiseModelParams()
+    (tmp_path / "bad.json").write_text("{not json", encoding="utf-8")
+    for value, words in (("missing.json", "is not a file"), ("bad.json", "is not a camera-model parameter file")):
+        study_file.write_text(f'[study]\nnoise_params = "{value}"\n', encoding="utf-8")
+        with pytest.raises(StudyError, match=words):
+            load_study(study_file)

@@ -63,6 +63,7 @@ STUDY_DEFAULTS: dict[str, Any] = {
     "backend": "mjx",
     "batch_size": 1024,
     "script": "",
+    "noise_params": "",
 }
 #: Keys the ``asal-batch run`` options may override, with the option that does it.
 OVERRIDE_FLAGS = {
@@ -71,6 +72,7 @@ OVERRIDE_FLAGS = {
     "backend": "--backend",
     "seed": "--seed",
     "batch_size": "--batch-size",
+    "noise_params": "--noise-params",
 }
 TABLES = ("study", "config", "sweep")
 #: Largest study file read: study files are a few kB of text; a bigger file (or a
@@ -113,6 +115,8 @@ class Study:
             written beside the results).
         sweep: The validated ``[sweep]`` table
             (:class:`~asal_batch.study.sweep.Sweep`), or ``None`` for a single point.
+        noise_params: Absolute path of a camera-model parameter file (JSON, as
+            ``asal-batch validate`` writes it), or ``None`` for the defaults.
     """
 
     name: str
@@ -127,6 +131,13 @@ class Study:
     path: Path
     overrides: tuple[tuple[str, Any], ...] = ()
     sweep: Any = None
+    noise_params: Path | None = None
+
+    def camera_model(self):
+        """The statistical camera model's parameters: the study's file, or the defaults."""
+        from asal_batch.sensing.noise import NoiseModelParams
+
+        return NoiseModelParams() if self.noise_params is None else NoiseModelParams.load_json(self.noise_params)
 
     def points(self) -> list[dict]:
         """Point index -> EpisodeConfig overrides (``[{}]`` without a sweep)."""
@@ -164,7 +175,8 @@ class Study:
         given = dict(self.overrides)
         values = {"name": self.name, "description": self.description, "seed": self.seed,
                   "episodes": self.episodes, "installs": self.installs, "backend": self.backend,
-                  "batch_size": self.batch_size, "script": "" if self.script is None else str(self.script)}
+                  "batch_size": self.batch_size, "script": "" if self.script is None else str(self.script),
+                  "noise_params": "" if self.noise_params is None else str(self.noise_params)}
         for key, value in values.items():
             note = f"  # {OVERRIDE_FLAGS[key]} on the command line" if key in given else ""
             lines.append(f"{key} = {toml_value(value)}{note}")
@@ -389,7 +401,7 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
 
     # Types first, so the range checks below can compare numbers.
     study_types = {"name": str, "description": str, "seed": int, "episodes": int, "installs": (str, int, list),
-                   "backend": str, "batch_size": int, "script": str}
+                   "backend": str, "batch_size": int, "script": str, "noise_params": str}
     for key, want in study_types.items():
         v = values[key]
         if key == "installs":
@@ -449,6 +461,22 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
         if not is_file:
             bad("script", f"is not a file (read relative to the study file: {script})")
 
+    noise_params = None
+    if values["noise_params"].strip():
+        try:
+            noise_params = (path.parent / values["noise_params"]).resolve()
+            is_file = noise_params.is_file()
+        except (OSError, ValueError) as exc:
+            bad("noise_params", f"is not a usable file name ({getattr(exc, 'strerror', None) or exc})")
+        if not is_file:
+            bad("noise_params", f"is not a file (read relative to the study file: {noise_params})")
+        from asal_batch.sensing.noise import NoiseModelParams
+
+        try:
+            NoiseModelParams.load_json(noise_params)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            bad("noise_params", f"is not a camera-model parameter file ({' '.join(str(exc).split())})")
+
     try:
         plan = resolve_plan(script, config.gravity_scale)
     except ValueError as exc:  # ScriptError: the message names the install and the reason
@@ -479,7 +507,8 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
         name=values["name"], description=values["description"], seed=values["seed"],
         episodes=values["episodes"], installs=spec, backend=values["backend"],
         batch_size=values["batch_size"], script=script, config=config, path=path,
-        overrides=tuple((k, given[k]) for k in OVERRIDE_FLAGS if k in given), sweep=sweep)
+        overrides=tuple((k, given[k]) for k in OVERRIDE_FLAGS if k in given), sweep=sweep,
+        noise_params=noise_params)
 
 
 def _install_outside(spec: str, n: int) -> int | None:

@@ -249,14 +249,16 @@ def _load(job: PartJob) -> _Loaded:
         return loaded
 
 
-def _runner(script, gravity_scale: float):
-    key = (None if script is None else str(script), float(gravity_scale))
+def _runner(script, gravity_scale: float, study=None):
+    noise = None if study is None or study.noise_params is None else str(study.noise_params)
+    key = (None if script is None else str(script), float(gravity_scale), noise)
     with _LOCK:
         if key not in _RUNNERS:
             from asal_batch.runner import Runner
             from asal_batch.study.config import resolve_plan
 
-            _RUNNERS[key] = Runner(resolve_plan(script, gravity_scale))
+            params = study.camera_model() if study is not None else None
+            _RUNNERS[key] = Runner(resolve_plan(script, gravity_scale), noise_params=params)
         return _RUNNERS[key]
 
 
@@ -320,7 +322,7 @@ def _run_part(job: PartJob, point: int, batch: int) -> dict:
     study = loaded.study
     cfg = loaded.configs[point]
     inst, eps, k = part_inputs(loaded.installs, study.episodes, job.batch_size, batch)
-    df = _runner(study.script, cfg.gravity_scale).run_batch(cfg, inst, eps, study.seed, point, study.backend)
+    df = _runner(study.script, cfg.gravity_scale, study).run_batch(cfg, inst, eps, study.seed, point, study.backend)
     return write_part_file(job.root, point, batch, df.iloc[:k].reset_index(drop=True))
 
 

@@ -103,11 +103,15 @@ def study_identity(study, batch_size: int) -> dict:
     script = None
     if study.script is not None:
         script = hashlib.sha256(Path(study.script).read_bytes()).hexdigest()
-    return _canonical({
+    identity = {
         "name": study.name, "seed": study.seed, "episodes": study.episodes, "installs": study.installs,
         "backend": study.backend, "batch_size": batch_size, "script_sha256": script,
         "config": dataclasses.asdict(study.config), "points": study.points(),
-    })
+    }
+    if getattr(study, "noise_params", None) is not None:
+        # Only when set, so that the hash of a study without one is what it was.
+        identity["noise_params_sha256"] = hashlib.sha256(Path(study.noise_params).read_bytes()).hexdigest()
+    return _canonical(identity)
 
 
 def study_hash(study, batch_size: int) -> str:
