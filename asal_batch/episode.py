@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from asal_batch import constants as C
+from asal_batch.sensing.noise import fabrication_terms
 from asal_batch.truss.deflection import pivot_compliance
 from asal_batch.truss.script import AssemblyPlan, Scenario
 
@@ -315,7 +316,12 @@ class EpisodeParams(NamedTuple):
         axis_tilt: Receptacle misalignment (2, 2) [rad]: clocking about the strut
             axis (column 0, checked against the 2 deg joint tolerance) and a
             second component kept for the vision-validation scenes.
-        fab_bias: Target fabrication bias in target coordinates (2, 3) [m].
+        fab_bias: Target fabrication bias in target coordinates (2, 3) [m]: the
+            mean dot offset plus the mask shift (:func:`noise.fabrication_terms`).
+        fab_shape: What the dot scatter does to a planar pose beyond the shift,
+            (2, 3): pattern scale, anisotropy and residual (``fabrication_terms``).
+        dot_offsets: Each dot's placement error in (u, v), (2, 5, 2) [m].
+        mask_shift: Shift of the whole mask in (u, v), (2, 2) [m].
         intensity_scale: Multiplier of the lighting schedule (1 = nominal).
         shadow_scale: Shadow-bias multiplier.
         robot_bias: Absolute positioning error of the arm, (6,) [m, rad]
@@ -333,6 +339,9 @@ class EpisodeParams(NamedTuple):
     target_offset: jnp.ndarray
     axis_tilt: jnp.ndarray
     fab_bias: jnp.ndarray
+    fab_shape: jnp.ndarray
+    dot_offsets: jnp.ndarray
+    mask_shift: jnp.ndarray
     intensity_scale: jnp.ndarray
     shadow_scale: jnp.ndarray
     robot_bias: jnp.ndarray
@@ -377,9 +386,11 @@ def sample_episode(cfg: EpisodeConfig, table, key, install, episode) -> EpisodeP
     target_offset = jnp.where(has, gs * table.grav_target[install] + fab_pos + mis + base, 0.0)
     tilt = jnp.deg2rad(cfg.receptacle_axis_sigma_deg) * normal(ks[3], (2, 2))
     n_dots = len(C.TARGET_DOTS_IN)
-    dot_bias = cfg.dot_position_sigma_in * IN / math.sqrt(n_dots) * normal(ks[4], (2, 2))
+    # Each dot off its place (hand-laid tape, §3) and the whole mask shifted (§7): what a
+    # planar pose estimate makes of them is a shift plus shape terms (noise.fabrication_terms).
+    dots = cfg.dot_position_sigma_in * IN * normal(ks[4], (2, n_dots, 2))
     mask = cfg.mask_shift_sigma_in * IN * normal(ks[5], (2, 2))
-    fab_bias = jnp.concatenate([dot_bias + mask, jnp.zeros((2, 1))], axis=1)
+    fab_bias, fab_shape = fabrication_terms(dots, mask)
     robot_bias = jnp.concatenate([cfg.robot_bias_sigma * normal(ks[6], (3,)),
                                   jnp.deg2rad(cfg.robot_bias_rot_sigma_deg) * normal(ks[7], (3,))])
     vap_error = jnp.concatenate([cfg.vap_arrival_sigma * normal(ks[8], (3,)),
@@ -391,6 +402,7 @@ def sample_episode(cfg: EpisodeConfig, table, key, install, episode) -> EpisodeP
     return EpisodeParams(
         install=jnp.asarray(install, jnp.int32), episode=jnp.asarray(episode, jnp.int32),
         groove_offset=groove_offset, target_offset=target_offset, axis_tilt=tilt, fab_bias=fab_bias,
+        fab_shape=fab_shape, dot_offsets=dots, mask_shift=mask,
         intensity_scale=jnp.ones(()), shadow_scale=jnp.asarray(cfg.shadow_scale, jnp.float32),
         robot_bias=robot_bias, vap_error=vap_error, cam_mount=cam, ee_roll_stiffness=k_roll,
         operator_u=op, key=jax.random.fold_in(key, 7))

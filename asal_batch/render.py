@@ -17,9 +17,43 @@ from asal_batch import constants as C  # noqa: E402
 CAMERAS = ("cam_l", "cam_r")
 
 
+class housing_lights:
+    """Context manager: only one camera housing's lights on while its camera renders.
+
+    MuJoCo's renderer shades with at most 8 lights (the headlight included); the
+    scene has five per housing, so rendering with all ten on silently dropped three
+    of the right housing's and its target came out half as bright. The other
+    housing's lamps, 1.9 m away and aimed past the target, add nothing to a
+    camera's own picture, so each camera is rendered with its own housing lit.
+
+    Args:
+        model: Compiled ``mujoco.MjModel`` with lights named ``light_<side><k>``.
+        camera: Camera name ending in ``_l`` or ``_r``; other names change nothing.
+    """
+
+    def __init__(self, model, camera: str):
+        self.model = model
+        side = camera[-1] if camera[-2:] in ("_l", "_r") else None
+        other = {"l": "r", "r": "l"}.get(side)
+        self.off = [] if other is None else [
+            i for i in range(model.nlight) if (model.light(i).name or "").startswith(f"light_{other}")]
+
+    def __enter__(self):
+        self.saved = self.model.light_active.copy()
+        self.model.light_active[self.off] = 0
+        return self
+
+    def __exit__(self, *exc):
+        self.model.light_active[:] = self.saved
+        return False
+
+
 def render_cameras(model, data, width: int = C.IMAGE_WIDTH_PX, height: int = C.IMAGE_HEIGHT_PX,
                    cameras=CAMERAS) -> dict[str, np.ndarray]:
-    """Render RGB images (H, W, 3 uint8) of the named cameras at the current state."""
+    """Render RGB images (H, W, 3 uint8) of the named cameras at the current state.
+
+    Each camera is rendered with its own housing's lights only (:class:`housing_lights`).
+    """
     import mujoco
 
     out = {}
@@ -29,8 +63,9 @@ def render_cameras(model, data, width: int = C.IMAGE_WIDTH_PX, height: int = C.I
         opt.geomgroup[3] = 0
         opt.sitegroup[:] = 0
         for cam in cameras:
-            renderer.update_scene(data, camera=cam, scene_option=opt)
-            out[cam] = renderer.render().copy()
+            with housing_lights(model, cam):
+                renderer.update_scene(data, camera=cam, scene_option=opt)
+                out[cam] = renderer.render().copy()
     return out
 
 

@@ -18,7 +18,7 @@ One approach tick, for each camera:
    target (strut-length errors, receptacle misalignment, base error, vibration) are
    applied to the camera instead, as the opposite displacement: rendering depends
    only on the camera-target relative pose, and this keeps one compiled model per
-   install. The target's fabrication bias moves its dot geoms in the target plane.
+   install. The target's fabrication errors move its dot geoms in the target plane.
 3. The housing lights are set to the image's intensity; the frame is rendered as
    radiance (bracketed when it saturates, :func:`asal_batch.render.render_radiance`),
    exposed through the CCD model with noise seeded from (seed, point, episode,
@@ -32,10 +32,11 @@ episodes. :func:`run_vision_episodes` returns the same outcome table as
 :func:`asal_batch.runner.run_episodes`; :func:`matched_comparison` runs the same
 installations with both sensors.
 
-What the rendered path leaves out (choices, for speed): shadows (the noise model's
-``shadow_scale`` bias has no counterpart here unless ``shadows=True``), and the
-per-dot part of the fabrication error (the pattern moves as a whole, by the
-episode's ``fab_bias``, which is what the statistical model represents).
+What the rendered path leaves out (a choice, for speed): shadows (the noise
+model's ``shadow_scale`` bias has no counterpart here unless ``shadows=True``).
+The fabrication errors are the episode's own: each dot of a target is moved by
+its drawn placement error plus the mask shift, the draws from which the
+statistical sensor takes its ``fab_bias`` and ``fab_shape``.
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ import pandas as pd  # noqa: E402
 
 from asal_batch import constants as C  # noqa: E402
 from asal_batch.guidance import procedure as P  # noqa: E402
+from asal_batch.render import housing_lights  # noqa: E402
 from asal_batch.sensing import noise as noise_model  # noqa: E402
 
 IN = C.INCH
@@ -205,16 +207,18 @@ def _quat(rot: np.ndarray) -> np.ndarray:
     return q
 
 
-def _set_fabrication(vs: VisionScene, row, fab_bias: np.ndarray) -> None:
-    """Move each own target's dots by the episode's fabrication bias (target plane)."""
+def _set_fabrication(vs: VisionScene, row, dot_offsets: np.ndarray, mask_shift: np.ndarray) -> None:
+    """Put each dot of each own target where the episode's fabrication put it: its own
+    placement error plus the mask's shift, in the target plane."""
     m, d = vs.model, vs.data
     for s in range(2):
         if vs.own_dots[s] is None:
             continue
-        shift_world = fab_bias[s, 0] * np.asarray(row.target[s][1]) + fab_bias[s, 1] * np.asarray(row.target[s][2])
+        u, v = np.asarray(row.target[s][1]), np.asarray(row.target[s][2])
         for j, g in enumerate(vs.own_dots[s]):
+            off = dot_offsets[s, j] + mask_shift[s]
             xmat = d.xmat[m.geom_bodyid[g]].reshape(3, 3)
-            m.geom_pos[g] = vs.own_dot_pos[s][j] + xmat.T @ shift_world
+            m.geom_pos[g] = vs.own_dot_pos[s][j] + xmat.T @ (off[0] * u + off[1] * v)
 
 
 def _render(vs: VisionScene, width: int, height: int, headroom: float = 16.0) -> list[np.ndarray]:
@@ -230,11 +234,12 @@ def _render(vs: VisionScene, width: int, height: int, headroom: float = 16.0) ->
     m = vs.model
 
     def shoot(cam):
-        r.update_scene(vs.data, camera=cam, scene_option=opt)
-        return r.render().copy()
+        with housing_lights(m, f"vis_{side}"):
+            r.update_scene(vs.data, camera=cam, scene_option=opt)
+            return r.render().copy()
 
     out = []
-    for cam in vs.cam_ids:
+    for side, cam in zip("lr", vs.cam_ids):
         img = shoot(cam)
         lo = img.astype(np.float32) / 255.0
         if (img >= 254).any():
@@ -388,7 +393,7 @@ def vision_approach(runner, cfg, params_one, seed_words, shadows=False, width=C.
     row = jax.tree.map(lambda x: np.asarray(x[int(params_one.install)]), runner.table_np)
     number = int(runner.table_np.number[int(params_one.install)])
     vs = vision_scene(runner.plan, number, cfg.lens, float(cfg.gravity_scale), shadows)
-    _set_fabrication(vs, row, np.asarray(params_one.fab_bias))
+    _set_fabrication(vs, row, np.asarray(params_one.dot_offsets), np.asarray(params_one.mask_shift))
     st, keys = fns["init"](table, knobs, params_one)
     for t in range(P.APPROACH_TICKS):
         if not bool(P.approach_active(st)):

@@ -176,7 +176,7 @@ def test_cli_ctrl_c_writes_nothing_and_exits_130(tmp_path, capsys, monkeypatch):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(runner, "run_episodes", interrupted)
-    monkeypatch.setattr(runner, "Runner", lambda plan: None)  # no install table to build
+    monkeypatch.setattr(runner, "Runner", lambda plan, **kw: None)  # no install table to build
     out_dir = tmp_path / "out"
     code = cli.main(["run", str(write(tmp_path, '[study]\ninstalls = "1,5"\nepisodes = 2\n')),
                      "--out", str(out_dir)])

@@ -3,10 +3,12 @@
 Few episodes (rendering runs one image at a time): install 5 (``less``, two
 receptacles, a far-side target in the left camera's view) at the paper's
 laboratory, and the same install with the fixed light level that suits 12 in.
-Seeds: study seed 0, episode indices as in the runs. Tolerances: 0.05 in per
-camera axis on every position the pipeline reports (the brief's clean-image
-figure; renders here carry CCD noise and the episode's errors), and the issue's
-bleeding claim at 5.75 in.
+Seeds: study seed 0, episode indices as in the runs. Tolerances: 0.05 in across
+the line of sight on every position the pipeline reports (the brief's
+clean-image figure; renders here carry CCD noise and the episode's errors), and
+the paper's +/-0.25 in (§3) along it: the episode's dot placement errors (0.01 in
+per dot) scale the pattern, which a planar pose reads as range (about 0.06 in at
+12 in, one sigma); and the issue's bleeding claim at 5.75 in.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from asal_batch.episode import EpisodeConfig
 
 INSTALL = 5
 POS_TOL_IN = 0.05
+RANGE_TOL_IN = 0.25
 
 
 @pytest.fixture(scope="module")
@@ -57,8 +60,9 @@ def test_vision_episode_installs_with_accurate_estimates(variable_run, runner, p
     assert ranges[0] == pytest.approx(C.POSE_E_RANGE_IN, abs=0.01) and ranges[-1] == pytest.approx(C.VAP_RANGE_IN)
     for r in recs:
         assert r.result.ok, f"tick {r.tick} cam {r.side} at {r.range_in:.2f} in: {r.result.status}"
-        err = (r.result.position - r.truth_cam) / C.INCH
-        assert np.all(np.abs(err) < POS_TOL_IN), f"tick {r.tick} cam {r.side}: error {err} in"
+        err = np.abs(r.result.position - r.truth_cam) / C.INCH
+        assert err[0] < POS_TOL_IN and err[1] < POS_TOL_IN and err[2] < RANGE_TOL_IN, \
+            f"tick {r.tick} cam {r.side}: error {err} in (camera x, y, range)"
     # The outcome table has the batch runs' columns (plus the sensor), so tables concatenate.
     noise = runner.run_batch(EpisodeConfig(), np.array([INSTALL - 1]), np.array([0]), seed=0)
     assert set(noise.columns) | {"sensor"} == set(df.columns)

@@ -7,26 +7,23 @@ appears turned 180 deg relative to the left one (its receptacle points the
 other way along the strut).
 
 Renders run with shadows off (speed; the shadow bias is the noise model's
-business) and through :func:`asal_batch.render.render_radiance` so that the
-CCD model sees over-exposure. Seeds: CCD noise seed 7 unless stated.
+business) through :func:`asal_batch.validate.make_shooter` (HDR radiance as
+:func:`asal_batch.render.render_radiance`, so that the CCD model sees
+over-exposure; only the rendering camera's housing lit). Seeds: CCD noise seed 7 unless stated.
 Tolerances: 0.05 in per axis on the target centre (the brief), 1 px on dot
 identification.
 """
 
 from __future__ import annotations
 
-import functools
-
-import mujoco
 import numpy as np
 import pytest
 
 from asal_batch import constants as C
-from asal_batch.render import camera_pose, render_radiance
-from asal_batch.scene import build_install_scene
 from asal_batch.sensing import ccd
 from asal_batch.sensing import pipeline as P
 from asal_batch.sensing.noise import variable_intensity
+from asal_batch.validate import make_shooter
 
 INSTALL = 5
 #: Target-centre tolerance per camera axis [in] (the brief; the paper's pose
@@ -42,59 +39,12 @@ def _variable(range_in: float) -> float:
     return float(variable_intensity(range_in * C.INCH))
 
 
-def make_shooter(plan):
-    """A cached renderer of install 5 at (range [in], intensity, yaw [deg]).
-
-    Each shot holds the radiance of both cameras and, per camera with a
-    receptacle, the true target centre (camera frame, m), the true dot image
-    points and the database expectations of every receptacle of that node.
-    """
-
-    @functools.cache
-    def _shoot(range_in: float, intensity: float, yaw_deg: float = 0.0):
-        truss = plan.truss
-        ins = plan[INSTALL]
-        pose = truss.tool_pose(ins.strut, range_in, aim=True)
-        if yaw_deg:
-            c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
-            pose[:3, :3] = pose[:3, :3] @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        scene = build_install_scene(plan, INSTALL, wrist_pose=truss.local_pose(ins.strut, pose),
-                                    light_intensity=intensity)
-        model, data = scene.compile()
-        model.light_castshadow[:] = 0
-        radiance = render_radiance(model, data)
-        shot = {"scene": scene, "radiance": radiance, "cams": {}}
-        wrist = data.xpos[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "wrist")]
-        for side, node in scene.receptacle_sides.items():
-            cam = f"cam_{side}"
-            pos, rot = camera_pose(model, data, cam)
-            # Truth: the compiled scene's dot geoms (deflected, sagged) in the camera frame.
-            gid = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM,
-                                     f"node_{truss.node_names[node]}_rec{ins.strut}_dot{j}")
-                   for j in range(len(C.TARGET_DOTS_IN))]
-            dots_c = (data.geom_xpos[gid] - pos) @ rot
-            k = P.camera_matrix(scene.lens)
-            dots_px = dots_c[:, :2] / dots_c[:, 2:] * k[0, 0] + k[:2, 2]
-            # Database expectations: every receptacle of this node, undeflected.
-            expected = []
-            for s in truss.struts_at(node):
-                rec = truss.receptacle(s, node)
-                centre = scene.to_local(rec.target_centre)
-                expected.append(P.expected_from_world(
-                    scene.to_local(rec.target_dots()), pos, rot, scene.lens,
-                    midpoint_distance=float(np.linalg.norm(centre - wrist)),
-                    name="own" if s == ins.strut else f"{truss.node_names[node]}/{s}"))
-            shot["cams"][cam] = {"centre": dots_c[:4].mean(axis=0), "dots_px": dots_px,
-                                 "expected": expected}
-        return shot
-
-    return _shoot
-
-
 @pytest.fixture(scope="module")
 def shoot(plan):
-    """Module-wide cached :func:`make_shooter`."""
-    return make_shooter(plan)
+    """Module-wide cached :func:`asal_batch.validate.make_shooter` (install 5, 12 mm)."""
+    shooter = make_shooter(plan, INSTALL)
+    yield shooter
+    shooter.shooter.close()
 
 
 def _rgb8(radiance: np.ndarray) -> np.ndarray:

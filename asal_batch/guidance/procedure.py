@@ -236,10 +236,11 @@ def _image_side(cfg, nparams, intr, params, row, key, p_true, r_true, side, inte
     pattern_ok = jnp.stack([jnp.asarray(True), cfg.pattern_paper & row.opposite_ok[side]])
     cpos, crot = camera_true(params, p_true, r_true, side)
     fab = jnp.stack([params.fab_bias[side], params.fab_bias[side]])
+    shape = jnp.stack([params.fab_shape[side], params.fab_shape[side]])
     sel = noise_model.select_target(nparams, key, cpos, crot, cands, pattern_ok, intensity, intr, p_true,
-                                    fab_bias=fab, shadow_scale=params.shadow_scale)
+                                    fab_bias=fab, shadow_scale=params.shadow_scale, fab_shape=shape)
     own = noise_model.observe(nparams, key, cpos, crot, jax.tree.map(lambda x: x[0], cands), intensity, intr,
-                              fab_bias=fab[0], shadow_scale=params.shadow_scale)
+                              fab_bias=fab[0], shadow_scale=params.shadow_scale, fab_shape=shape[0])
     return sel, own
 
 

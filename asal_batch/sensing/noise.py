@@ -21,6 +21,18 @@ distribution whose shape follows the paper and a camera's physics:
   that grows with range as a camera's does: lateral ``sigma = s_px * z / f``
   and range ``sigma = s_range_px * z^2 / (f * extent)`` (depth from apparent
   size). Halving the focal length (6 mm lens) doubles both.
+* Fabrication shape (§3, §7; found on rendered images, see
+  :mod:`asal_batch.validate`): dot-location errors do more than shift the
+  pattern. Their isotropic scale part ``s`` reads as a range error
+  (depth from size: the estimate scales by ``1 - fab_scale_gain * s``); their
+  anisotropic part ``a >= 0`` biases the range short, because a planar pose
+  explains a pattern shrunk along one axis by a tilt but one stretched only by
+  coming closer (``- fab_aniso_gain * a``); and what no planar pose explains
+  (the residual, RMS ``rho``) makes the pipeline reject the pattern once
+  ``rho * f / z`` approaches its reprojection limit (``fab_fit_limit_px``).
+  :func:`fabrication_terms` turns per-dot offsets into ``fab_bias`` and these
+  ``fab_shape = (s, a, rho)`` terms; :func:`observe` applies them only when
+  given ``fab_shape``, so callers that pass none get the original model.
 * Angles (§3, figs. 13-15): "far beyond expected bounds ... almost random". A
   planar target seen nearly face-on has a two-fold pose ambiguity (the normal
   mirrored about the line of sight); the model picks the wrong branch with a
@@ -63,6 +75,14 @@ LIGHT_REF_RANGE = C.VAP_RANGE_IN * C.INCH
 #: noise s has relative scale error s / (sqrt(N) * f * extent / z), which is why
 #: ``pixel_sigma_range_px`` is a per-estimate (already sqrt(N)-reduced) sigma.
 TARGET_EXTENT = float(np.sqrt(np.mean(np.sum((DOT_UV - DOT_UV.mean(axis=0)) ** 2, axis=1))))
+
+
+#: Reference image scale of the bleeding threshold: f / r of the 12 mm lens at
+#: the VAP [px/m] (see ``exposure_bleed_size_exponent``).
+SIZE_REF = C.focal_px(C.DEFAULT_LENS) / LIGHT_REF_RANGE
+#: fold_in constants of the fabrication-shape draws (see :func:`observe`).
+_FAB_NOISE_STREAM = 0x66616230
+_FAB_FIT_STREAM = 0x66616231
 
 
 def _tiny(x) -> jnp.ndarray:
@@ -151,6 +171,51 @@ class NoiseModelParams:
             branch (normal mirrored about the line of sight: pitch and yaw
             flip relative to the line of sight). choice: 0.5, a planar target
             seen nearly face-on gives no information on the branch.
+        pixel_sigma_exponent: Extra range dependence of the lateral noise:
+            ``sigma_lat`` is multiplied by ``(z / r_ref)^k`` (``r_ref`` the VAP
+            range). choice: 0.0 (the pinhole law above); a calibration
+            against rendered images may fit it (centroid noise in pixels
+            grows as the dots shrink with range).
+        pixel_sigma_range_exponent: The same for the range noise
+            ``sigma_r``. choice: 0.0.
+        fab_scale_gain: Range error per unit isotropic scale error ``s`` of
+            the dot pattern (``fab_shape[0]``): the estimate is scaled by
+            ``1 - fab_scale_gain * s - fab_aniso_gain * a``. choice: 0.0 by
+            default, because the default range noise (``pixel_sigma_range_px``)
+            already stands for every range error, fabrication included; the
+            calibration on renders fits it near 1 (depth from apparent size)
+            together with a much smaller pixel noise (used only when
+            ``fab_shape`` is given).
+        fab_aniso_gain: Range bias per unit anisotropic stretch ``a``
+            (``fab_shape[1]``, >= 0). choice: 0.0 (calibrated on renders:
+            0.3-0.5). Used only when ``fab_shape`` is given.
+        fab_fit_limit_px: Image RMS of the dot errors no planar pose
+            explains (``fab_shape[2] * f / z``) [px] at which the pipeline
+            rejects the pattern half the time (its reprojection limit).
+            choice: 1e6 px, never (used only when ``fab_shape`` is given;
+            calibrated on renders: about 2-3 px).
+        fab_fit_width: Logistic width of that rejection in log residual.
+            choice: 0.15.
+        fab_noise_lateral_gain: Lateral std added per metre of the
+            unexplained dot residual ``rho`` (``fab_shape[2]``): the part of
+            the dot errors no similarity explains still moves the planar
+            pose's centre a little. choice: 0.0 (renders: about 0.25). Used
+            only when ``fab_shape`` is given.
+        fab_noise_range_gain: Relative range std added per unit
+            ``rho / extent``. choice: 0.0 (renders: about 0.3). Used only
+            when ``fab_shape`` is given.
+        fab_residual_range_gain: Range bias per unit ``rho / extent``: a
+            pattern distorted in a way no planar pose explains tends to be
+            fitted closer (the estimate is scaled by an extra
+            ``1 - gain * rho / extent``). choice: 0.0 (renders: about 0.1).
+            Used only when ``fab_shape`` is given.
+        exposure_bleed_size_exponent: Dependence of the bleeding threshold
+            on the pattern's image size: ``exposure_bleed`` is multiplied by
+            ``(s / s_ref)^k`` with ``s = f / r`` [px/m] and ``s_ref`` the
+            12 mm lens at the VAP. Bloom of a given exposure reaches a fixed
+            number of pixels, so dots imaged smaller (farther, or a shorter
+            lens) merge at a lower exposure. choice: 0.0, the threshold as
+            before (renders: about 0.16).
     """
 
     pixel_sigma_px: float = 0.25
@@ -168,6 +233,16 @@ class NoiseModelParams:
     max_view_angle_deg: float = 60.0
     angle_sigma_deg: float = 15.0
     flip_prob: float = 0.5
+    pixel_sigma_exponent: float = 0.0
+    pixel_sigma_range_exponent: float = 0.0
+    fab_scale_gain: float = 0.0
+    fab_aniso_gain: float = 0.0
+    fab_fit_limit_px: float = 1.0e6
+    fab_fit_width: float = 0.15
+    fab_noise_lateral_gain: float = 0.0
+    fab_noise_range_gain: float = 0.0
+    fab_residual_range_gain: float = 0.0
+    exposure_bleed_size_exponent: float = 0.0
 
     # -- immutable update and (de)serialisation -------------------------------
     def replace(self, **changes: Any) -> "NoiseModelParams":
@@ -398,20 +473,110 @@ def log_exposure(params: NoiseModelParams, p_cam, intensity):
     )
 
 
-def detection_probabilities(params: NoiseModelParams, log_e):
+def detection_probabilities(params: NoiseModelParams, log_e, log_size=None):
     """Probabilities of being lit enough and of bleeding, from log-exposure.
 
     Args:
         params: Model parameters.
         log_e: log(exposure), any shape.
+        log_size: ``log(s / s_ref)`` of the pattern's image scale (see
+            :func:`log_image_scale`), or None: the bleeding threshold does not
+            depend on it (as before ``exposure_bleed_size_exponent``).
 
     Returns:
         ``(p_lit, p_bleed)``, logistic in log-exposure about ``exposure_min``
-        and ``exposure_bleed`` with their widths.
+        and ``exposure_bleed`` (times ``(s / s_ref)^k`` when ``log_size`` is
+        given) with their widths.
     """
     p_lit = jax.nn.sigmoid((log_e - jnp.log(params.exposure_min)) / params.exposure_min_width)
-    p_bleed = jax.nn.sigmoid((log_e - jnp.log(params.exposure_bleed)) / params.exposure_bleed_width)
+    log_bleed = jnp.log(params.exposure_bleed)
+    if log_size is not None:
+        log_bleed = log_bleed + params.exposure_bleed_size_exponent * log_size
+    p_bleed = jax.nn.sigmoid((log_e - log_bleed) / params.exposure_bleed_width)
     return p_lit, p_bleed
+
+
+def log_image_scale(p_cam, f_px):
+    """``log(s / s_ref)``: image scale ``s = f / r`` of a target against the 12 mm lens at the VAP.
+
+    Args:
+        p_cam: Target centre in the camera frame (..., 3) [m].
+        f_px: Focal length [px].
+
+    Returns:
+        Log scale ratio, shape (...).
+    """
+    p = jnp.asarray(p_cam)
+    r = jnp.maximum(jnp.linalg.norm(p, axis=-1), _tiny(p))
+    return jnp.log(f_px / (r * SIZE_REF))
+
+
+def fit_probability(params: NoiseModelParams, fab_residual, depth, f_px):
+    """Probability that the pipeline accepts a pattern despite its fabrication.
+
+    Args:
+        params: Model parameters.
+        fab_residual: RMS of the dot-location errors no planar pose explains
+            (``fab_shape[2]``, see :func:`fabrication_terms`) [m], any shape.
+        depth: Target depth in the camera frame [m].
+        f_px: Focal length [px].
+
+    Returns:
+        Logistic in the log of the image residual ``fab_residual * f / depth``
+        about ``fab_fit_limit_px``: 1 for a perfect target.
+    """
+    res = jnp.asarray(fab_residual)
+    tiny = _tiny(res)
+    res_px = res * f_px / jnp.maximum(jnp.asarray(depth, res.dtype), tiny)
+    z = (jnp.log(params.fab_fit_limit_px) - jnp.log(jnp.maximum(res_px, tiny))) / params.fab_fit_width
+    return jax.nn.sigmoid(z)
+
+
+def fabrication_terms(dot_offsets, mask_shift=None):
+    """Effective fabrication inputs of :func:`observe` from per-dot errors.
+
+    A target's dots sit off their nominal (u, v) places by ``dot_offsets``
+    (hand-laid tape, paper §3) and the whole laminated mask may shift by
+    ``mask_shift`` (paper §7, fig. 23). What a planar pose estimate makes of
+    that, to first order about the pattern centroid ``c_i``:
+
+    * ``fab_bias`` (u, v, 0): the mean dot offset plus the mask shift (a rigid
+      shift moves the estimated centre with it);
+    * ``fab_shape[0]`` = ``s``, the least-squares isotropic scale of the
+      offsets ``d_i`` (offset minus mean): ``sum(c_i . d_i) / sum |c_i|^2``;
+    * ``fab_shape[1]`` = ``a = |s_u - s_v| / 2`` with ``s_u``, ``s_v`` the
+      per-axis scales ``sum(c_iu d_iu) / sum c_iu^2`` (and v);
+    * ``fab_shape[2]`` = ``rho``, the RMS over dots of what the best
+      similarity (shift, in-plane rotation, scale) leaves of ``d_i`` [m].
+
+    Pure JAX, broadcasting over leading dimensions (vmap- and jit-safe), so a
+    batch run can draw per-dot offsets and call it per target.
+
+    Args:
+        dot_offsets: (..., n_dots, 2) offsets of the dots in (u, v) [m],
+            :data:`DOT_UV` order.
+        mask_shift: (..., 2) rigid shift of the pattern in (u, v) [m]; zeros
+            if None.
+
+    Returns:
+        ``(fab_bias, fab_shape)``, each (..., 3).
+    """
+    d_all = jnp.asarray(dot_offsets)
+    dtype = jnp.result_type(d_all, jnp.float32)
+    d_all = d_all.astype(dtype)
+    c = jnp.asarray(DOT_UV - DOT_UV.mean(axis=0), dtype)  # (n, 2)
+    mean = jnp.mean(d_all, axis=-2)
+    shift = mean if mask_shift is None else mean + jnp.asarray(mask_shift, dtype)
+    d = d_all - mean[..., None, :]
+    scale = jnp.sum(c * d, axis=(-2, -1)) / jnp.sum(c * c)
+    s_uv = jnp.sum(c * d, axis=-2) / jnp.sum(c * c, axis=0)  # (..., 2)
+    aniso = 0.5 * jnp.abs(s_uv[..., 0] - s_uv[..., 1])
+    jc = jnp.stack([-c[:, 1], c[:, 0]], axis=-1)  # c turned 90 deg: in-plane rotation
+    rot = jnp.sum(jc * d, axis=(-2, -1)) / jnp.sum(jc * jc)
+    resid = d - scale[..., None, None] * c - rot[..., None, None] * jc
+    rho = jnp.sqrt(jnp.mean(jnp.sum(resid * resid, axis=-1), axis=-1))
+    fab_bias = jnp.concatenate([shift, jnp.zeros(shift.shape[:-1] + (1,), dtype)], axis=-1)
+    return fab_bias, jnp.stack([scale, aniso, rho], axis=-1)
 
 
 # ---------------------------------------------------------------------------
@@ -495,6 +660,7 @@ def observe(
     intr: CameraIntrinsics,
     fab_bias=None,
     shadow_scale=1.0,
+    fab_shape=None,
 ) -> ImageObservation:
     """Simulate the pose estimator on one image of one target.
 
@@ -512,6 +678,13 @@ def observe(
             zeros if None.
         shadow_scale: Multiplier of the shadow bias (1.0 = default model;
             0 switches shadows off).
+        fab_shape: Fabrication shape terms ``(s, a, rho)`` of this target
+            (3,) (:func:`fabrication_terms`): add noise growing with ``rho``
+            (``fab_noise_*_gain``), scale the estimate by ``1 - fab_scale_gain
+            * s - fab_aniso_gain * a - fab_residual_range_gain * rho / extent``
+            and reject the
+            pattern with probability ``1 - fit_probability(rho)``. None (the
+            default) leaves all of it out: the model as it was before them.
 
     Returns:
         The :class:`ImageObservation`.
@@ -538,7 +711,8 @@ def observe(
 
     # -- lighting ---------------------------------------------------------------
     log_e = log_exposure(params, centre_c, intensity)
-    p_lit, p_bleed = detection_probabilities(params, log_e)
+    # The size term is 0 * finite with the default exponent: p_bleed unchanged.
+    p_lit, p_bleed = detection_probabilities(params, log_e, log_image_scale(centre_c, intr.f_px))
     lit = jax.random.uniform(k_lit, dtype=dtype) < p_lit
     bled = jax.random.uniform(k_bleed, dtype=dtype) < p_bleed
     detected = in_view & lit & ~bled
@@ -567,6 +741,10 @@ def observe(
     sigma_lat = params.pixel_sigma_px * depth / intr.f_px
     extent = TARGET_EXTENT * jnp.sqrt(jnp.clip(cos_view, jnp.maximum(cos_floor, tiny), 1.0))
     rel_sigma_z = params.pixel_sigma_range_px * depth / (intr.f_px * extent)
+    # Extra power of range (exponents 0 by default: a factor of exactly 1).
+    depth_rel = jnp.maximum(depth, tiny) / LIGHT_REF_RANGE
+    sigma_lat = sigma_lat * depth_rel ** params.pixel_sigma_exponent
+    rel_sigma_z = rel_sigma_z * depth_rel ** params.pixel_sigma_range_exponent
     scale = jnp.where(
         jax.random.uniform(k_outlier, dtype=dtype) < params.outlier_prob, params.outlier_scale, 1.0
     )
@@ -574,6 +752,27 @@ def observe(
     lateral = jnp.stack([sigma_lat * eps[0], sigma_lat * eps[1], jnp.zeros((), dtype)])
     position = (mean_c + lateral) * (1.0 + rel_sigma_z * eps[2])
     position_sigma = jnp.stack([sigma_lat, sigma_lat, rel_sigma_z * depth])
+    if fab_shape is not None:
+        # Static branch: without shape terms the original model is untouched
+        # (same draws, same numbers). Their draws take keys folded off the
+        # image key with large constants: with threefry_partitionable (JAX's
+        # default) fold_in(key, i) equals split(key, n)[i], so small i would
+        # replay the bleed and pixel-noise draws above.
+        shape = jnp.asarray(fab_shape, dtype)
+        eps_f = jax.random.normal(jax.random.fold_in(key, _FAB_NOISE_STREAM), (3,), dtype)
+        lat_f = params.fab_noise_lateral_gain * shape[2]
+        rel_f = params.fab_noise_range_gain * shape[2] / extent
+        position = (position + jnp.stack([lat_f * eps_f[0], lat_f * eps_f[1], jnp.zeros((), dtype)])) * (
+            1.0 + rel_f * eps_f[2]
+        )
+        position = position * (
+            1.0 - params.fab_scale_gain * shape[0] - params.fab_aniso_gain * shape[1]
+            - params.fab_residual_range_gain * shape[2] / extent
+        )
+        position_sigma = jnp.sqrt(position_sigma**2 + jnp.stack([lat_f, lat_f, rel_f * depth]) ** 2)
+        p_fit = fit_probability(params, shape[2], depth, intr.f_px)
+        fit_ok = jax.random.uniform(jax.random.fold_in(key, _FAB_FIT_STREAM), dtype=dtype) < p_fit
+        detected = detected & fit_ok
 
     # -- angles ---------------------------------------------------------------
     true_angles = target_angles(n_c, u_c)
@@ -612,6 +811,7 @@ def select_target(
     ee_midpoint,
     fab_bias=None,
     shadow_scale=1.0,
+    fab_shape=None,
 ) -> Selection:
     """Target identification among candidate targets in one image (paper §7).
 
@@ -637,6 +837,8 @@ def select_target(
         ee_midpoint: End-effector midpoint in world (3,) [m].
         fab_bias: Per-candidate fabrication bias (K, 3) [m], zeros if None.
         shadow_scale: Multiplier of the shadow bias.
+        fab_shape: Per-candidate fabrication shape terms (K, 3) (see
+            :func:`observe`); None leaves them out.
 
     Returns:
         The :class:`Selection`.
@@ -645,9 +847,15 @@ def select_target(
     dtype = jnp.result_type(jnp.asarray(cam_pos), jnp.float32)
     fab = jnp.zeros((n_cand, 3), dtype) if fab_bias is None else jnp.asarray(fab_bias, dtype)
     k_cands = jax.random.split(key, n_cand)
-    obs = jax.vmap(observe, in_axes=(None, 0, None, None, 0, None, None, 0, None))(
-        params, k_cands, cam_pos, cam_rot, candidates, intensity, intr, fab, shadow_scale
-    )
+    if fab_shape is None:
+        obs = jax.vmap(observe, in_axes=(None, 0, None, None, 0, None, None, 0, None))(
+            params, k_cands, cam_pos, cam_rot, candidates, intensity, intr, fab, shadow_scale
+        )
+    else:
+        obs = jax.vmap(observe, in_axes=(None, 0, None, None, 0, None, None, 0, None, 0))(
+            params, k_cands, cam_pos, cam_rot, candidates, intensity, intr, fab, shadow_scale,
+            jnp.asarray(fab_shape, dtype),
+        )
     eligible = obs.detected & jnp.asarray(pattern_ok, bool)
     dist = jnp.linalg.norm(jnp.asarray(candidates.centre, dtype) - jnp.asarray(ee_midpoint, dtype), axis=-1)
     best = jnp.argmin(jnp.where(eligible, dist, jnp.inf))

@@ -1,0 +1,701 @@
+"""Maximum-likelihood calibration of the statistical camera model on rendered images.
+
+The batch runs draw pose estimates from :mod:`asal_batch.sensing.noise`; this
+module fits that model's parameters to what the real image pipeline
+(:mod:`asal_batch.sensing.pipeline`) reports on rendered images of the same
+scene, so that the thousands of cheap episodes inherit the pipeline's accuracy
+and failure rates (DESIGN.md: "validation is a comparison of two runs that
+differ only in the sensor").
+
+Data
+----
+A table (pandas DataFrame), one row per rendered image, with the columns of
+:data:`REQUIRED_COLUMNS` (SI units; :mod:`asal_batch.validate` writes it as
+``images.csv``): the true target centre ``p`` and axes ``u, v, n`` in the
+camera frame (OpenCV axes), the light intensity, the lens, the per-dot
+fabrication offsets and mask shift the rendered target carried, whether the
+pipeline reported a pose for the correct ("own") target, and its estimate.
+
+Likelihood
+----------
+For image ``i`` let ``(b_i, (s_i, a_i, rho_i)) = fabrication_terms(dots_i,
+mask_i)`` (:func:`asal_batch.sensing.noise.fabrication_terms`), ``f_i`` the
+focal length, ``z_i`` the depth and ``e_i = est_i - p_i`` the pipeline's error.
+The parameters ``theta`` are those of
+:class:`~asal_batch.sensing.noise.NoiseModelParams`; the model quantities are
+exactly those of :func:`~asal_batch.sensing.noise.observe`:
+
+* mean:  ``m_i = p_i + fab_gain * (b_iu u_i + b_iv v_i) + shadow_i``,
+  ``g_i = fab_scale_gain * s_i + fab_aniso_gain * a_i +
+  fab_residual_range_gain * rho_i / extent``, and the error mean
+  ``mu_i = (1 - g_i) m_i - p_i``;
+* spreads: ``sigma_lat = pixel_sigma_px * z / f * (z / r_ref)^alpha``,
+  ``r = pixel_sigma_range_px * z / (f * extent) * (z / r_ref)^beta`` (relative,
+  along the ray), ``lam = fab_noise_lateral_gain * rho``, ``q =
+  fab_noise_range_gain * rho / extent``; per camera axis ``k``:
+  ``sigma_ik^2 = (1 - g_i)^2 ([k < 2] (sigma_lat^2 + lam^2) + m_ik^2 (r^2 + q^2))``
+  (the model's range noise scales the whole vector, so it reaches x and y by
+  ``m_ik / z``; the small products of two noises are dropped);
+* detection and identification:
+  ``P_i = V_i * p_lit(E_i) * (1 - p_bleed(E_i)) * p_fit(rho_i f_i / z_i)`` with
+  ``V_i`` the model's visibility (0/1), ``E_i`` its exposure
+  (:func:`~asal_batch.sensing.noise.log_exposure`) and ``p_lit``, ``p_bleed``
+  of :func:`~asal_batch.sensing.noise.detection_probabilities` (the bleeding
+  threshold scaled by ``(s_i / s_ref)^exposure_bleed_size_exponent``, ``s_i =
+  f_i / |p_i|`` the image scale),
+  ``p_fit`` of :func:`~asal_batch.sensing.noise.fit_probability`.
+
+With ``y_i = 1`` when the pipeline reported a pose for the own target (a
+wrong target, a bled or under-lit pattern, a rejected fit all give 0)::
+
+    NLL(theta) = - sum_i [ y_i log P_i + (1 - y_i) log(1 - P_i) ]
+                 - sum_{i: y_i = 1} sum_{k in x, y, z} log N_k(e_ik)
+
+with ``N_k`` the normal density of mean ``mu_ik`` and std ``sigma_ik``, or, when
+the outlier probability ``pi`` is fitted or nonzero, the mixture
+``(1 - pi) N(mu, sigma^2) + pi N(mu, (outlier_scale sigma)^2)``. The three axes
+are treated as independent (per-axis Gaussian terms). Probabilities are
+clipped to [1e-6, 1 - 1e-6].
+
+Fitting: Adam (optax) on the mean NLL per image, over the parameters the data
+identify (:func:`identifiable_parameters`; the others stay at their start
+values). Positive parameters are fitted as logs, the logistic widths as the
+log of their excess over :data:`WIDTH_FLOOR`, the range exponents as they
+are, the outlier probability as a logit. Parameters whose default switches a
+term off (a gain of 0, a rejection limit of 1e6 px) start from a value where
+the likelihood has a gradient (:data:`FIT_START`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import os
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from asal_batch import constants as C
+from asal_batch.sensing import noise as N
+from asal_batch.sensing.camera import CameraIntrinsics
+
+#: Dots per target.
+N_DOTS = len(C.TARGET_DOTS_IN)
+#: Columns a calibration table must have (SI units, camera frame = OpenCV axes).
+REQUIRED_COLUMNS = (
+    ["true_x_m", "true_y_m", "true_z_m"]
+    + [f"{a}_cam_{k}" for a in ("u", "v", "n") for k in "xyz"]
+    + ["intensity", "lens", "detected", "est_x_m", "est_y_m", "est_z_m"]
+    + [f"dot{j}_d{a}_m" for j in range(N_DOTS) for a in "uv"]
+    + ["mask_du_m", "mask_dv_m"]
+)
+#: Optional columns and their defaults.
+OPTIONAL_COLUMNS = {"shadow_scale": 0.0}
+
+#: Parameters a calibration may fit, and how each is parameterised.
+TRANSFORMS = {
+    "pixel_sigma_px": "log",
+    "pixel_sigma_range_px": "log",
+    "pixel_sigma_exponent": "real",
+    "pixel_sigma_range_exponent": "real",
+    "outlier_prob": "logit",
+    "outlier_scale": "log",
+    "fab_gain": "log",
+    "shadow_gain": "log",
+    "fab_scale_gain": "log",
+    "fab_aniso_gain": "log",
+    "fab_fit_limit_px": "log",
+    "fab_fit_width": "width",
+    "fab_noise_lateral_gain": "log",
+    "fab_noise_range_gain": "log",
+    "fab_residual_range_gain": "log",
+    "exposure_min": "log",
+    "exposure_min_width": "width",
+    "exposure_bleed": "log",
+    "exposure_bleed_width": "width",
+    "exposure_bleed_size_exponent": "real",
+    "beam_exponent": "log",
+}
+#: Start values for parameters whose default switches their term off (a gain
+#: of 0 has no log, a limit of 1e6 px has no gradient). choice: round values
+#: of the size the renders show.
+FIT_START = {
+    "fab_scale_gain": 1.0,  # depth from apparent size: the scale error is a range error
+    "fab_aniso_gain": 0.3,
+    "fab_fit_limit_px": 3.0,
+    "fab_noise_lateral_gain": 0.1,
+    "fab_noise_range_gain": 0.1,
+    "fab_residual_range_gain": 0.05,
+    "outlier_prob": 0.01,
+    "shadow_gain": 0.005 * C.INCH,
+}
+#: Smallest logistic width a fit may reach (in log exposure or log residual).
+#: choice: 0.05. With few images in the transition the classes separate and
+#: the maximum-likelihood width collapses to 0 (a step: overconfident between
+#: the cells it saw); 5 % is about the exposure scatter a cell's pose
+#: perturbations give.
+WIDTH_FLOOR = 0.05
+#: Clip of the detection probability inside the Bernoulli terms.
+P_CLIP = 1e-6
+
+
+class ImageBatch(NamedTuple):
+    """The per-image inputs of the likelihood, as arrays (leading dim = images).
+
+    Attributes:
+        p: True target centre in the camera frame (n, 3) [m].
+        u: Target u axis in the camera frame (n, 3).
+        v: Target v axis (n, 3).
+        n: Target outward normal (n, 3).
+        intensity: Light intensity (n,).
+        intr: Intrinsics per image (fields (n,)).
+        fab_bias: ``fabrication_terms`` bias (n, 3) [m] (target frame).
+        fab_shape: ``fabrication_terms`` shape terms (n, 3).
+        shadow_scale: Shadow multiplier (n,).
+        detected: 1.0 where the pipeline reported the own target (n,).
+        err: Pipeline error ``est - p`` (n, 3) [m], 0 where not detected.
+    """
+
+    p: jnp.ndarray
+    u: jnp.ndarray
+    v: jnp.ndarray
+    n: jnp.ndarray
+    intensity: jnp.ndarray
+    intr: CameraIntrinsics
+    fab_bias: jnp.ndarray
+    fab_shape: jnp.ndarray
+    shadow_scale: jnp.ndarray
+    detected: jnp.ndarray
+    err: jnp.ndarray
+
+
+class Moments(NamedTuple):
+    """The model's per-image prediction.
+
+    Attributes:
+        mean: Mean position error ``mu`` (n, 3) [m].
+        sigma: Per-axis std ``sigma`` (n, 3) [m] (outliers excluded).
+        p_detect: Detection and identification probability ``P`` (n,).
+        in_view: Visibility ``V`` (n,) bool.
+        p_lit: Lit probability (n,).
+        p_bleed: Bleed probability (n,).
+        p_fit: Fabrication fit-acceptance probability (n,).
+    """
+
+    mean: jnp.ndarray
+    sigma: jnp.ndarray
+    p_detect: jnp.ndarray
+    in_view: jnp.ndarray
+    p_lit: jnp.ndarray
+    p_bleed: jnp.ndarray
+    p_fit: jnp.ndarray
+
+
+@dataclasses.dataclass
+class CalibrationResult:
+    """Outcome of :func:`fit`.
+
+    Attributes:
+        params: The fitted parameter set (a new :class:`NoiseModelParams`).
+        start: The parameter set the fit started from (after :data:`FIT_START`).
+        names: Names of the fitted parameters.
+        nll_start: Mean NLL per image at the start.
+        nll_end: Mean NLL per image at the end.
+        history: Mean NLL per Adam step (steps,).
+        n_images: Images in the fit.
+        n_detected: Of which with a pose of the own target.
+        reasons: Why each parameter was fitted or kept (from
+            :func:`identifiable_parameters`, when it chose).
+    """
+
+    params: N.NoiseModelParams
+    start: N.NoiseModelParams
+    names: tuple[str, ...]
+    nll_start: float
+    nll_end: float
+    history: np.ndarray
+    n_images: int
+    n_detected: int
+    reasons: dict[str, str] = dataclasses.field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------
+# Table -> arrays
+# ---------------------------------------------------------------------------
+def check_table(df) -> None:
+    """Raise ValueError naming the missing columns of a calibration table."""
+    missing = [c for c in REQUIRED_COLUMNS if c not in df.columns]
+    if missing:
+        raise ValueError(f"calibration table lacks columns {missing}")
+
+
+def batch_from_table(df) -> ImageBatch:
+    """Arrays of the likelihood from a table of rendered-image results.
+
+    Args:
+        df: DataFrame with :data:`REQUIRED_COLUMNS` (see the module doc).
+
+    Returns:
+        The :class:`ImageBatch` (float32).
+    """
+    check_table(df)
+
+    def cols(names):
+        return jnp.asarray(df[list(names)].to_numpy(dtype=np.float64), jnp.float32)
+
+    n_img = len(df)
+    p = cols(["true_x_m", "true_y_m", "true_z_m"])
+    u = cols([f"u_cam_{k}" for k in "xyz"])
+    v = cols([f"v_cam_{k}" for k in "xyz"])
+    nn = cols([f"n_cam_{k}" for k in "xyz"])
+    dots = cols([f"dot{j}_d{a}_m" for j in range(N_DOTS) for a in "uv"]).reshape(n_img, N_DOTS, 2)
+    mask = cols(["mask_du_m", "mask_dv_m"])
+    fab_bias, fab_shape = N.fabrication_terms(dots, mask)
+    f_px = np.array([C.focal_px(str(lens)) for lens in df["lens"]], dtype=np.float32)
+    w, h = float(C.IMAGE_WIDTH_PX), float(C.IMAGE_HEIGHT_PX)
+    ones = np.ones(n_img, np.float32)
+    intr = CameraIntrinsics(f_px=jnp.asarray(f_px), cx=jnp.asarray(ones * (w - 1) / 2),
+                            cy=jnp.asarray(ones * (h - 1) / 2), width=jnp.asarray(ones * w),
+                            height=jnp.asarray(ones * h))
+    detected = df["detected"].to_numpy().astype(bool)
+    est = df[["est_x_m", "est_y_m", "est_z_m"]].to_numpy(dtype=np.float64)
+    err = np.where(detected[:, None], np.nan_to_num(est - np.asarray(p, np.float64)), 0.0)
+    shadow = (df["shadow_scale"].to_numpy(dtype=np.float64) if "shadow_scale" in df.columns
+              else np.full(n_img, OPTIONAL_COLUMNS["shadow_scale"]))
+    return ImageBatch(
+        p=p, u=u, v=v, n=nn, intensity=cols(["intensity"])[:, 0], intr=intr,
+        fab_bias=fab_bias, fab_shape=fab_shape, shadow_scale=jnp.asarray(shadow, jnp.float32),
+        detected=jnp.asarray(detected, jnp.float32), err=jnp.asarray(err, jnp.float32))
+
+
+# ---------------------------------------------------------------------------
+# The model's moments per image
+# ---------------------------------------------------------------------------
+def _one_image(params: N.NoiseModelParams, p, u, v, n, intensity, intr, fab_bias, fab_shape, shadow_scale,
+               use_shape: bool):
+    """Moments of one image (camera frame); mirrors ``noise.observe`` term by term."""
+    dtype = p.dtype
+    tiny = N._tiny(p)
+    in_view, cos_view = N.visibility(params, p, u, v, n, intr)
+    log_e = N.log_exposure(params, p, intensity)
+    p_lit, p_bleed = N.detection_probabilities(params, log_e, N.log_image_scale(p, intr.f_px))
+    # Biases. The camera sits at the origin of its own frame.
+    fab_c = params.fab_gain * (fab_bias[0] * u + fab_bias[1] * v + fab_bias[2] * n)
+    to_light = -p
+    along_n = jnp.dot(to_light, n)
+    in_plane_away = -(to_light - along_n * n)
+    cos_floor = jnp.cos(jnp.deg2rad(params.max_view_angle_deg))
+    denom = jnp.maximum(along_n, jnp.maximum(jnp.linalg.norm(to_light) * cos_floor, tiny))
+    shadow_c = params.shadow_gain * shadow_scale * in_plane_away / denom
+    mean_c = p + fab_c + shadow_c
+    # Spreads.
+    depth = jnp.abs(mean_c[2])
+    extent = N.TARGET_EXTENT * jnp.sqrt(jnp.clip(cos_view, jnp.maximum(cos_floor, tiny), 1.0))
+    depth_rel = jnp.maximum(depth, tiny) / N.LIGHT_REF_RANGE
+    sigma_lat = params.pixel_sigma_px * depth / intr.f_px * depth_rel ** params.pixel_sigma_exponent
+    rel = (params.pixel_sigma_range_px * depth / (intr.f_px * extent)
+           * depth_rel ** params.pixel_sigma_range_exponent)
+    if use_shape:
+        g = (params.fab_scale_gain * fab_shape[0] + params.fab_aniso_gain * fab_shape[1]
+             + params.fab_residual_range_gain * fab_shape[2] / extent)
+        lat_f = params.fab_noise_lateral_gain * fab_shape[2]
+        rel_f = params.fab_noise_range_gain * fab_shape[2] / extent
+        p_fit = N.fit_probability(params, fab_shape[2], depth, intr.f_px)
+    else:
+        g = jnp.zeros((), dtype)
+        lat_f = jnp.zeros((), dtype)
+        rel_f = jnp.zeros((), dtype)
+        p_fit = jnp.ones((), dtype)
+    lateral_var = jnp.stack([sigma_lat**2 + lat_f**2, sigma_lat**2 + lat_f**2, jnp.zeros((), dtype)])
+    var = (1.0 - g) ** 2 * (lateral_var + mean_c**2 * (rel**2 + rel_f**2))
+    mean_err = (1.0 - g) * mean_c - p
+    p_det = in_view.astype(dtype) * p_lit * (1.0 - p_bleed) * p_fit
+    return mean_err, jnp.sqrt(jnp.maximum(var, tiny)), p_det, in_view, p_lit, p_bleed, p_fit
+
+
+@functools.partial(jax.jit, static_argnames=("use_shape",))
+def image_moments(params: N.NoiseModelParams, batch: ImageBatch, use_shape: bool = True) -> Moments:
+    """The model's prediction for every image of a batch.
+
+    Args:
+        params: Model parameters.
+        batch: The images (:func:`batch_from_table`).
+        use_shape: Apply the fabrication shape terms (``fab_shape``), as a
+            batch run that passes ``fab_shape`` to ``observe`` does. False
+            gives the model as the batch runs use it without them.
+
+    Returns:
+        The :class:`Moments`.
+    """
+    one = functools.partial(_one_image, use_shape=use_shape)
+    out = jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, 0))(
+        params, batch.p, batch.u, batch.v, batch.n, batch.intensity, batch.intr, batch.fab_bias,
+        batch.fab_shape, batch.shadow_scale)
+    return Moments(*out)
+
+
+def negative_log_likelihood(params: N.NoiseModelParams, batch: ImageBatch, use_shape: bool = True,
+                            mixture: bool | None = None) -> jnp.ndarray:
+    """Mean negative log-likelihood per image (see the module doc).
+
+    Args:
+        params: Model parameters.
+        batch: The images.
+        use_shape: Apply the fabrication shape terms.
+        mixture: Use the outlier mixture for the position terms; None: when
+            ``params.outlier_prob`` is not exactly 0 (decided on the concrete
+            value, so pass it explicitly under a trace).
+
+    Returns:
+        Scalar mean NLL.
+    """
+    if mixture is None:
+        mixture = float(params.outlier_prob) != 0.0
+    mo = image_moments(params, batch, use_shape)
+    y = batch.detected
+    p = jnp.clip(mo.p_detect, P_CLIP, 1.0 - P_CLIP)
+    nll_det = -(y * jnp.log(p) + (1.0 - y) * jnp.log1p(-p))
+    z = (batch.err - mo.mean) / mo.sigma
+    log_n = -0.5 * z**2 - jnp.log(mo.sigma) - 0.5 * math.log(2.0 * math.pi)
+    if mixture:
+        k = params.outlier_scale
+        log_out = -0.5 * (z / k) ** 2 - jnp.log(mo.sigma * k) - 0.5 * math.log(2.0 * math.pi)
+        pi = jnp.clip(params.outlier_prob, P_CLIP, 1.0 - P_CLIP)
+        log_n = jnp.logaddexp(jnp.log1p(-pi) + log_n, jnp.log(pi) + log_out)
+    nll_pos = -jnp.sum(log_n, axis=-1) * y
+    return jnp.mean(nll_det + nll_pos)
+
+
+# ---------------------------------------------------------------------------
+# Which parameters the data identify
+# ---------------------------------------------------------------------------
+def identifiable_parameters(df, min_events: int = 3, min_width_events: int = 10) -> tuple[list[str], dict[str, str]]:
+    """Choose the parameters a table can identify, with the reason for each.
+
+    Rules (counts over the table's images):
+
+    * ``pixel_sigma_px``, ``pixel_sigma_range_px``: at least 10 poses of the
+      own target; their range exponents when those span a depth ratio >= 1.3.
+    * fabrication: ``fab_gain`` when some detected images carry dot offsets or
+      mask shifts; ``fab_scale_gain``, ``fab_aniso_gain``,
+      ``fab_noise_*_gain`` when at least 10 detected images carry dot offsets.
+    * ``fab_fit_limit_px`` when, among images with dot offsets, at least
+      ``min_events`` were rejected by the pipeline's fit (status
+      ``too_few_dots`` or a wrong target) and as many accepted; its width
+      with ``min_width_events`` of each.
+    * ``exposure_bleed`` with ``min_events`` ``bled`` images (and as many
+      detected), its width with ``min_width_events``, its image-scale
+      exponent when the bled images span a scale ratio >= 1.3;
+      ``exposure_min`` with ``min_events`` under-lit (``no_target``) images,
+      or ``min_width_events`` detected images dimmer than twice its default
+      (then the images bound it from above), its width with
+      ``min_width_events`` under-lit images.
+    * Kept fixed: ``shadow_gain`` (the renders carry no shadow of a mask
+      thickness), ``beam_exponent`` (pose perturbations too small to move a
+      target far off axis), ``outlier_*`` (no heavy tail to fit unless asked),
+      angles, visibility margins.
+
+    Args:
+        df: Calibration table (needs ``status``, ``detected``, the fabrication
+            columns and ``true_z_m``).
+        min_events: Events needed to fit a threshold.
+        min_width_events: Events needed to fit a transition width too.
+
+    Returns:
+        ``(names, reasons)``: the parameters to fit, and a reason for every
+        fittable parameter (fitted or kept).
+    """
+    det = df["detected"].to_numpy().astype(bool)
+    status = df["status"].astype(str).to_numpy() if "status" in df.columns else np.where(det, "ok", "no_target")
+    wrong = df["wrong_target"].to_numpy().astype(bool) if "wrong_target" in df.columns else np.zeros(len(df), bool)
+    dots = df[[f"dot{j}_d{a}_m" for j in range(N_DOTS) for a in "uv"]].to_numpy(dtype=float)
+    mask = df[["mask_du_m", "mask_dv_m"]].to_numpy(dtype=float)
+    has_dots = np.any(dots != 0.0, axis=1)
+    has_fab = has_dots | np.any(mask != 0.0, axis=1)
+    names: list[str] = []
+    reasons: dict[str, str] = {}
+
+    def decide(name, ok, why_yes, why_no):
+        reasons[name] = why_yes if ok else why_no
+        if ok:
+            names.append(name)
+
+    n_det = int(det.sum())
+    decide("pixel_sigma_px", n_det >= 10, f"{n_det} poses of the own target", f"only {n_det} poses")
+    decide("pixel_sigma_range_px", n_det >= 10, f"{n_det} poses of the own target", f"only {n_det} poses")
+    z = df["true_z_m"].to_numpy(dtype=float)[det]
+    ratio = float(z.max() / z.min()) if n_det else 1.0
+    for nm in ("pixel_sigma_exponent", "pixel_sigma_range_exponent"):
+        decide(nm, n_det >= 10 and ratio >= 1.3, f"depths span a ratio of {ratio:.2f}",
+               f"depth ratio {ratio:.2f} < 1.3 (range dependence not identified)")
+    n_fab = int(np.sum(det & has_fab))
+    n_dot = int(np.sum(det & has_dots))
+    decide("fab_gain", n_fab >= 10, f"{n_fab} detected images with fabrication errors",
+           f"only {n_fab} detected images with fabrication errors")
+    for nm in ("fab_scale_gain", "fab_aniso_gain", "fab_noise_lateral_gain", "fab_noise_range_gain",
+               "fab_residual_range_gain"):
+        decide(nm, n_dot >= 10, f"{n_dot} detected images with dot offsets",
+               f"only {n_dot} detected images with dot offsets")
+    rejected = has_dots & ~det & ((status == "too_few_dots") | wrong)
+    acc = has_dots & det
+    n_rej, n_acc = int(rejected.sum()), int(acc.sum())
+    decide("fab_fit_limit_px", n_rej >= min_events and n_acc >= min_events,
+           f"{n_rej} fits rejected, {n_acc} accepted", f"{n_rej} fits rejected (< {min_events})")
+    decide("fab_fit_width", n_rej >= min_width_events and n_acc >= min_width_events,
+           f"{n_rej} fits rejected, {n_acc} accepted", f"{n_rej} fits rejected (< {min_width_events})")
+    n_bled = int(np.sum(status == "bled"))
+    fit_bleed = n_bled >= min_events and n_det >= min_events
+    decide("exposure_bleed", fit_bleed, f"{n_bled} bled images", f"{n_bled} bled images (< {min_events})")
+    decide("exposure_bleed_width", n_bled >= min_width_events and n_det >= min_width_events,
+           f"{n_bled} bled images", f"{n_bled} bled images (< {min_width_events})")
+    p_true = jnp.asarray(df[["true_x_m", "true_y_m", "true_z_m"]].to_numpy(dtype=float), jnp.float32)
+    f_px = np.array([C.focal_px(str(lens)) for lens in df["lens"]])
+    scale = np.asarray(N.log_image_scale(p_true, jnp.asarray(f_px, jnp.float32)))
+    bled = status == "bled"
+    span = float(np.exp(scale[bled].max() - scale[bled].min())) if n_bled else 1.0
+    decide("exposure_bleed_size_exponent", fit_bleed and n_bled >= min_width_events and span >= 1.3,
+           f"bled images span an image-scale ratio of {span:.2f}",
+           f"bled images span an image-scale ratio of {span:.2f} (< 1.3, or too few)")
+    n_dark = int(np.sum((status == "no_target") & ~wrong))
+    # With no under-lit image the data still bound the threshold from above: the
+    # dimmest detected images (exposure below twice the default threshold) say it
+    # lies below them, and the fit moves it there instead of keeping a default the
+    # images contradict.
+    log_e = np.asarray(N.log_exposure(N.NoiseModelParams(), p_true,
+                                      jnp.asarray(df["intensity"].to_numpy(dtype=float), jnp.float32)))
+    n_dim = int(np.sum(det & (log_e < math.log(2.0 * N.NoiseModelParams().exposure_min))))
+    decide("exposure_min", (n_dark >= min_events or n_dim >= min_width_events) and n_det >= min_events,
+           f"{n_dark} under-lit images, {n_dim} detected at exposure < {2 * N.NoiseModelParams().exposure_min:g}",
+           f"{n_dark} under-lit (no_target) images (< {min_events}) and {n_dim} dim detections")
+    decide("exposure_min_width", n_dark >= min_width_events and n_det >= min_width_events,
+           f"{n_dark} under-lit images", f"{n_dark} under-lit images (< {min_width_events})")
+    reasons["shadow_gain"] = "kept: renders carry no shadow of a mask thickness"
+    reasons["beam_exponent"] = "kept: pose perturbations too small to identify the off-axis falloff"
+    reasons["outlier_prob"] = "kept: not asked for (no heavy tail fitted)"
+    reasons["outlier_scale"] = "kept: not asked for"
+    return names, reasons
+
+
+# ---------------------------------------------------------------------------
+# The fit
+# ---------------------------------------------------------------------------
+def _to_free(name: str, value: float) -> float:
+    kind = TRANSFORMS[name]
+    if kind == "log":
+        return math.log(value)
+    if kind == "width":
+        return math.log(max(value - WIDTH_FLOOR, 0.5 * WIDTH_FLOOR))
+    if kind == "logit":
+        return math.log(value / (1.0 - value))
+    return float(value)
+
+
+def _from_free(name: str, x):
+    kind = TRANSFORMS[name]
+    if kind == "log":
+        return jnp.exp(x)
+    if kind == "width":
+        return WIDTH_FLOOR + jnp.exp(x)
+    if kind == "logit":
+        return jax.nn.sigmoid(x)
+    return x
+
+
+def start_params(start: N.NoiseModelParams, names: Sequence[str]) -> N.NoiseModelParams:
+    """Start values of a fit: ``start`` with switched-off terms moved to :data:`FIT_START`."""
+    changes = {}
+    for nm in names:
+        val = float(getattr(start, nm))
+        off = (TRANSFORMS[nm] in ("log", "logit", "width") and val <= 0.0) or (nm == "fab_fit_limit_px" and val >= 1e3)
+        if off and nm in FIT_START:
+            changes[nm] = FIT_START[nm]
+    return start.replace(**changes)
+
+
+def fit(batch: ImageBatch, start: N.NoiseModelParams | None = None, names: Sequence[str] = (),
+        steps: int = 1500, learning_rate: float = 0.05, use_shape: bool = True) -> CalibrationResult:
+    """Fit parameters by maximum likelihood (Adam on the mean NLL).
+
+    Args:
+        batch: The images (:func:`batch_from_table`).
+        start: Parameters to start from (defaults if None); the unfitted
+            ones stay at these values.
+        names: Parameters to fit (keys of :data:`TRANSFORMS`).
+        steps: Adam steps.
+        learning_rate: Peak learning rate (cosine decay to a tenth).
+        use_shape: Include the fabrication shape terms.
+
+    Returns:
+        The :class:`CalibrationResult`.
+
+    Raises:
+        ValueError: For a parameter that cannot be fitted.
+    """
+    import optax
+
+    start = N.NoiseModelParams() if start is None else start
+    names = tuple(names)
+    for nm in names:
+        if nm not in TRANSFORMS:
+            raise ValueError(f"cannot fit {nm!r}; fittable: {sorted(TRANSFORMS)}")
+    start = start_params(start, names)
+    mixture = ("outlier_prob" in names) or float(start.outlier_prob) != 0.0
+    fixed = start.to_dict()
+    n_img = int(batch.p.shape[0])
+    n_det = int(np.sum(np.asarray(batch.detected)))
+    if not names:
+        nll = float(negative_log_likelihood(start, batch, use_shape, mixture))
+        return CalibrationResult(start, start, names, nll, nll, np.zeros(0), n_img, n_det)
+
+    def build(x):
+        vals = {k: jnp.asarray(v, jnp.float32) for k, v in fixed.items()}
+        for i, nm in enumerate(names):
+            vals[nm] = _from_free(nm, x[i])
+        return N.NoiseModelParams(**vals)
+
+    def loss(x):
+        return negative_log_likelihood(build(x), batch, use_shape, mixture)
+
+    x0 = jnp.asarray([_to_free(nm, float(getattr(start, nm))) for nm in names], jnp.float32)
+    sched = optax.cosine_decay_schedule(learning_rate, max(steps, 1), alpha=0.1)
+    opt = optax.adam(sched)
+
+    @jax.jit
+    def run(x):
+        def step(carry, _):
+            x, st = carry
+            val, g = jax.value_and_grad(loss)(x)
+            g = jnp.where(jnp.isfinite(g), g, 0.0)  # a stray inf in one step must not poison Adam
+            upd, st = opt.update(g, st, x)
+            return (optax.apply_updates(x, upd), st), val
+
+        (x, _), hist = jax.lax.scan(step, (x, opt.init(x)), None, length=steps)
+        return x, hist
+
+    x, hist = run(x0)
+    fitted = {nm: float(_from_free(nm, x[i])) for i, nm in enumerate(names)}
+    params = start.replace(**fitted)
+    nll = jax.jit(loss)
+    nll0, nll1 = float(nll(x0)), float(nll(x))
+    return CalibrationResult(params, start, names, nll0, nll1, np.asarray(hist), n_img, n_det)
+
+
+#: Parameters that act only through the fabrication shape terms (``fab_shape``).
+SHAPE_PARAMETERS = ("fab_scale_gain", "fab_aniso_gain", "fab_fit_limit_px", "fab_fit_width",
+                    "fab_noise_lateral_gain", "fab_noise_range_gain", "fab_residual_range_gain")
+
+
+def calibrate(table, out_json: str | os.PathLike | None = None, start: N.NoiseModelParams | None = None,
+              names: Sequence[str] | None = None, steps: int = 1500,
+              learning_rate: float = 0.05, use_shape: bool = True) -> CalibrationResult:
+    """Calibrate the statistical camera model on a table of rendered-image results.
+
+    Args:
+        table: DataFrame, one row per image (:data:`REQUIRED_COLUMNS`).
+        out_json: Write the fitted parameters here with
+            :meth:`NoiseModelParams.save_json` (loadable by
+            :meth:`NoiseModelParams.load_json`, i.e. by a study's
+            ``noise_params`` file); nothing is written if None.
+        start: Parameters to start from (defaults if None).
+        names: Parameters to fit; None lets :func:`identifiable_parameters`
+            choose from the table.
+        steps: Adam steps.
+        learning_rate: Peak learning rate.
+        use_shape: Fit the model with the fabrication shape terms (for
+            batch runs that pass ``fab_shape``). False fits the model as
+            batch runs without them use it: the shape-only parameters
+            (:data:`SHAPE_PARAMETERS`) are dropped and the pixel-noise terms
+            absorb what fabrication does to the estimate.
+
+    Returns:
+        The :class:`CalibrationResult` (``params`` is the new parameter set).
+    """
+    reasons: dict[str, str] = {}
+    if names is None:
+        names, reasons = identifiable_parameters(table)
+    if not use_shape:
+        names = [nm for nm in names if nm not in SHAPE_PARAMETERS]
+        for nm in SHAPE_PARAMETERS:
+            reasons[nm] = "kept: acts only through fab_shape (fit without it)"
+    res = fit(batch_from_table(table), start, names, steps=steps, learning_rate=learning_rate,
+              use_shape=use_shape)
+    res.reasons = reasons
+    if out_json is not None:
+        res.params.save_json(out_json)
+    return res
+
+
+# ---------------------------------------------------------------------------
+# Synthetic tables (tests, and a check of the likelihood against the sensor)
+# ---------------------------------------------------------------------------
+def synthetic_table(params: N.NoiseModelParams, ranges_in: Sequence[float], intensities: Sequence[float],
+                    dot_sigmas_in: Sequence[float], n_per_cell: int, seed: int = 0, lens: str = "12mm",
+                    pose_sigma_in: float = 0.3, tilt_sigma_deg: float = 5.0):
+    """A calibration table drawn from the statistical model itself.
+
+    Each cell (range x intensity x dot sigma) holds ``n_per_cell`` images of a
+    target roughly facing a camera at the origin, with a random offset and
+    tilt, random per-dot offsets of the cell's sigma, observed by
+    :func:`~asal_batch.sensing.noise.observe` with ``fab_shape``. The same
+    columns as a rendered table, so the calibration cannot tell them apart.
+
+    Args:
+        params: The "true" parameters.
+        ranges_in: Target ranges [in].
+        intensities: Light intensities.
+        dot_sigmas_in: Per-dot offset sigmas [in].
+        n_per_cell: Images per cell.
+        seed: Seed of all draws.
+        lens: Lens key.
+        pose_sigma_in: Lateral target offset sigma [in].
+        tilt_sigma_deg: Target tilt sigma [deg].
+
+    Returns:
+        DataFrame with :data:`REQUIRED_COLUMNS` plus ``status`` and the cell
+        factors ``range_in``, ``dot_sigma_in``.
+    """
+    import pandas as pd
+
+    from asal_batch.sensing.camera import intrinsics
+
+    rng = np.random.default_rng(seed)
+    intr = intrinsics(lens)
+    cells = np.array([(r, i, d) for r in ranges_in for i in intensities for d in dot_sigmas_in], float)
+    cell = np.repeat(np.arange(len(cells)), n_per_cell)
+    r_in, inten, dsig = cells[cell, 0], cells[cell, 1], cells[cell, 2]
+    n = len(cell)
+    centre = np.stack([rng.normal(0, pose_sigma_in, n), rng.normal(0, pose_sigma_in, n), r_in], axis=1) * C.INCH
+    tilt = np.radians(rng.normal(0, tilt_sigma_deg, (n, 2)))
+    normal = np.stack([np.sin(tilt[:, 0]), np.sin(tilt[:, 1]), -np.ones(n)], axis=1)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    u = np.array([1.0, 0.0, 0.0]) - normal[:, :1] * normal  # u in the plane, near +x
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = np.cross(normal, u)
+    offs = rng.normal(0.0, 1.0, (n, N_DOTS, 2)) * (dsig * C.INCH)[:, None, None]
+    fb, fs = N.fabrication_terms(jnp.asarray(offs, jnp.float32))
+    tv = N.TargetView(jnp.asarray(centre, jnp.float32), jnp.asarray(u, jnp.float32),
+                      jnp.asarray(v, jnp.float32), jnp.asarray(normal, jnp.float32))
+    keys = jax.random.split(jax.random.PRNGKey(seed), n)
+    obs_fn = jax.jit(jax.vmap(N.observe, in_axes=(None, 0, None, None, 0, 0, None, 0, None, 0)))
+    obs = obs_fn(params, keys, jnp.zeros(3), jnp.eye(3), tv, jnp.asarray(inten, jnp.float32), intr, fb, 0.0, fs)
+    det = np.asarray(obs.detected)
+    pos = np.asarray(obs.position, np.float64)
+    bled = np.asarray(obs.bled)
+    lit = np.asarray(obs.lit)
+    cols = {"range_in": r_in, "dot_sigma_in": dsig, "intensity": inten, "lens": [lens] * n,
+            "true_x_m": centre[:, 0], "true_y_m": centre[:, 1], "true_z_m": centre[:, 2],
+            "detected": det, "shadow_scale": np.zeros(n),
+            "status": np.where(det, "ok", np.where(bled, "bled", np.where(~lit, "no_target", "too_few_dots"))),
+            "mask_du_m": np.zeros(n), "mask_dv_m": np.zeros(n)}
+    for a, vec in (("u", u), ("v", v), ("n", normal)):
+        for j, ax in enumerate("xyz"):
+            cols[f"{a}_cam_{ax}"] = vec[:, j]
+    for j, ax in enumerate("xyz"):
+        cols[f"est_{ax}_m"] = np.where(det, pos[:, j], np.nan)
+    for j in range(N_DOTS):
+        cols[f"dot{j}_du_m"], cols[f"dot{j}_dv_m"] = offs[:, j, 0], offs[:, j, 1]
+    return pd.DataFrame(cols)

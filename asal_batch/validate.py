@@ -1,0 +1,1216 @@
+"""Validation of the statistical camera model against the rendered-image pipeline.
+
+The batch runs trust :mod:`asal_batch.sensing.noise` to stand for the vision
+system; this study checks that trust (DESIGN.md, issue 4). Over a grid of
+cells -- range (12 in down to pose E, 5.75 in; paper §7), lighting (fixed
+intensities and the variable schedule, §7), target fabrication (dot-location
+errors and mask shift, §3, §7), lens (12 mm, 6 mm; §3) and camera side -- it
+renders many images of install 5 with MuJoCo (random small perturbations of
+the camera pose, fabrication drawn per image and applied to the target's dots
+in the model, so the images carry them), exposes them through the CCD model
+(:mod:`asal_batch.sensing.ccd`: saturation, blooming, noise) and runs the
+OpenCV pose pipeline (:mod:`asal_batch.sensing.pipeline`) on them. For each
+cell it sets the pipeline's error per camera axis (bias, spread) and its
+detection and identification rates beside the statistical model's
+prediction for the same images, with the default parameters (as the batch
+runs use them today) and with parameters calibrated by maximum likelihood
+(:mod:`asal_batch.sensing.calibrate`) on a *fit* part of the grid; the
+*held-out* part (alternate ranges) checks the calibration against the
+issue's acceptance criteria: per-axis spread within 20 %, bias within
+0.02 in, detection probability within 0.05.
+
+Entry points: :func:`run_validation` (library), and for the command line
+:func:`add_validate_arguments` / :func:`run_validate` (``asal-batch
+validate``). The rendering loop is :func:`render_images`; its one-install
+renderer :class:`InstallShooter` (and :func:`make_shooter`, the cached
+helper the pipeline tests use) can be used alone.
+
+Optional hook: if a module ``asal_batch.vision_episode`` exists and defines
+``matched_comparison(out_dir, quick, seed) -> str`` (markdown: the same
+installations run with the rendered vision sensor and the statistical one),
+its text becomes a section of the report; if not, the report says so.
+
+Frames and units: errors are in the camera frame (OpenCV axes: x right, y
+down, z forward = range) and reported in inches; the tables keep SI.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import os
+import platform
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+
+from asal_batch import constants as C
+from asal_batch.render import camera_pose
+from asal_batch.scene import build_install_scene
+from asal_batch.sensing import pipeline as P
+
+#: Install rendered: 5 (B1-T0), a two-receptacle install whose left camera
+#: also sees a second target of its node (the paper's §7 multiple-target
+#: case, so identification is exercised) and whose right camera sees its own.
+DEFAULT_INSTALL = 5
+#: Acceptance criteria of the issue (held-out cells).
+SPREAD_TOLERANCE = 0.20  # |model sd / pipeline sd - 1|
+BIAS_TOLERANCE_IN = 0.02  # |model bias - pipeline bias| [in]
+DETECTION_TOLERANCE = 0.05  # |model P - pipeline rate|
+#: Fewest pipeline poses in a cell for its spread and bias to be judged.
+MIN_POSES = 5
+#: Camera pose perturbation per image. choice: the tool frame is moved by
+#: N(0, 0.2 in) per axis and turned by N(0, 0.5 deg) about each axis -- the
+#: size of the robot's and the approach's small errors -- so a cell's images
+#: are not copies of one view.
+POSE_SIGMA_IN = 0.2
+POSE_ROT_SIGMA_DEG = 0.5
+#: Baseline fabrication of the lighting block: EpisodeConfig's default dot
+#: sigma, rolled-back mask (paper §7 fix: no shift).
+BASELINE_FAB = (0.01, 0.0)
+AXES = ("x", "y", "z")
+AXIS_LABELS = {"x": "camera x (lateral)", "y": "camera y (vertical)", "z": "camera z (range)"}
+
+
+# ---------------------------------------------------------------------------
+# The grid
+# ---------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    """One cell of the validation grid (both camera sides are rendered in it).
+
+    Attributes:
+        range_in: Nominal tool range from the goal [in] (12 = VAP, 5.75 = pose E).
+        lighting: ``"fixed"`` or ``"variable"`` (paper §7).
+        level: Fixed light intensity (1.0 suits 12 in); ignored for variable.
+        dot_sigma_in: Per-dot location error sigma, per axis [in].
+        mask_sigma_in: Mask shift sigma, per axis [in] (laminated mask, §7).
+        lens: ``"12mm"`` or ``"6mm"``.
+        split: ``"fit"`` (calibration data) or ``"held_out"`` (acceptance).
+    """
+
+    range_in: float
+    lighting: str
+    level: float
+    dot_sigma_in: float
+    mask_sigma_in: float
+    lens: str
+    split: str = "fit"
+
+    @property
+    def intensity(self) -> float:
+        """Light intensity of the cell's images (the variable schedule at its range)."""
+        if self.lighting == "variable":
+            from asal_batch.sensing.noise import variable_intensity
+
+            return float(variable_intensity(self.range_in * C.INCH))
+        return float(self.level)
+
+    @property
+    def light_label(self) -> str:
+        """``"variable"`` or ``"fixed 1.00"``."""
+        return "variable" if self.lighting == "variable" else f"fixed {self.level:.2f}"
+
+    @property
+    def name(self) -> str:
+        """Unique, readable label."""
+        return (f"{self.lens} r{self.range_in:05.2f} {self.light_label.replace(' ', '')} "
+                f"dot{self.dot_sigma_in:.3f} mask{self.mask_sigma_in:.3f}")
+
+
+#: Grid presets: ranges, held-out ranges, fixed levels of the lighting block,
+#: fabrication levels of the fabrication block (variable light), lenses,
+#: images per cell.
+GRIDS = {
+    "full": {"ranges": (12.0, 10.5, 9.0, 7.5, 5.75), "held_out": (10.5, 7.5),
+             "fixed_levels": (0.25, 1.0, 2.0), "fab_levels": ((0.0, 0.0), (0.03, 0.0), (0.01, 0.03)),
+             "lenses": ("12mm", "6mm"), "images": 12},
+    "quick": {"ranges": (12.0, 9.5, 7.0, 5.75), "held_out": (9.5,), "fixed_levels": (1.0,),
+              "fab_levels": ((0.03, 0.0),), "lenses": ("12mm",), "images": 5},
+    "tiny": {"ranges": (12.0, 9.0, 7.0), "held_out": (9.0,), "fixed_levels": (),
+             "fab_levels": (), "lenses": ("12mm",), "images": 3},
+}
+
+
+def build_grid(preset: str = "full") -> list[Cell]:
+    """Cells of a grid preset (:data:`GRIDS`).
+
+    Two blocks share the variable-light, baseline-fabrication cells: the
+    lighting block (fixed levels and the variable schedule, baseline
+    fabrication) and the fabrication block (variable light, each fabrication
+    level). Every cell is crossed with the ranges and lenses; ranges in
+    ``held_out`` form the held-out part.
+
+    Args:
+        preset: ``"full"``, ``"quick"`` or ``"tiny"``.
+
+    Returns:
+        The list of :class:`Cell`.
+    """
+    g = GRIDS[preset]
+    cells = []
+    for lens in g["lenses"]:
+        for r in g["ranges"]:
+            split = "held_out" if r in g["held_out"] else "fit"
+            lights = [("fixed", lv) for lv in g["fixed_levels"]] + [("variable", 1.0)]
+            for mode, lv in lights:
+                cells.append(Cell(r, mode, lv, *BASELINE_FAB, lens, split))
+            for dot, mask in g["fab_levels"]:
+                cells.append(Cell(r, "variable", 1.0, dot, mask, lens, split))
+    return cells
+
+
+# ---------------------------------------------------------------------------
+# Rendering one install at chosen poses, light levels and target fabrication
+# ---------------------------------------------------------------------------
+class InstallShooter:
+    """Renders the end-effector cameras of one install scene, compiled once.
+
+    The wrist (a mocap body) is moved, the housing lights are rescaled and the
+    target dots are displaced in the compiled model between shots, so one
+    ``mujoco.Renderer`` serves every image of a lens. Shadows are off by
+    default (speed; the shadow bias is the statistical model's business and
+    the dots, proud of the mask, cast none that move their centroids).
+
+    Args:
+        plan: The resolved assembly plan.
+        install: Install number (1-based); the default 5 (B1-T0) is a
+            two-receptacle install whose left camera also sees a second target
+            of its node (paper §7) and whose right camera sees its own only.
+        lens: ``"12mm"`` or ``"6mm"``.
+        shadows: Let the housing lights cast shadows (about 4x slower).
+    """
+
+    def __init__(self, plan, install: int = DEFAULT_INSTALL, lens: str = C.DEFAULT_LENS,
+                 shadows: bool = False):
+        import mujoco
+
+        self.plan = plan
+        self.install = int(install)
+        self.lens = lens
+        self.scene = build_install_scene(plan, self.install, lens=lens)
+        self.model, self.data = self.scene.compile()
+        if not shadows:
+            self.model.light_castshadow[:] = 0
+        m = self.model
+        # The scene was built at intensity 1.0: the lights scale linearly from there.
+        self._light0 = (m.light_diffuse.copy(), m.light_specular.copy(), m.light_ambient.copy())
+        names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_LIGHT, i) or "" for i in range(m.nlight)]
+        # Housing lights are named light_<side><k> (asal_batch.scene).
+        self._light_side = np.array([n[6:7] if n.startswith("light_") else "" for n in names])
+        self._renderer = None
+        self._opt = mujoco.MjvOption()
+        self._opt.geomgroup[3] = 0  # collision proxies are not part of the picture
+        self._opt.sitegroup[:] = 0
+        self._wrist_mocap = int(m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "wrist")])
+        self._wrist_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "wrist")
+        truss = plan.truss
+        strut = self.scene.install.strut
+        self.sides = dict(self.scene.receptacle_sides)  # "l"/"r" -> node id
+        self._dots: dict[str, list[int]] = {}
+        self._mask: dict[str, int] = {}
+        self._geom_pos0 = m.geom_pos.copy()
+        for side, node in self.sides.items():
+            prefix = f"node_{truss.node_names[node]}_rec{strut}"
+            self._dots[side] = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{prefix}_dot{j}")
+                                for j in range(len(C.TARGET_DOTS_IN))]
+            self._mask[side] = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{prefix}_mask")
+        self.intensity = 1.0
+        # Nominal (unfabricated) target frames; the nodes do not move with the wrist.
+        self._frames = {side: _frame_from_dots(self.data.geom_xpos[ids].copy()) for side, ids in self._dots.items()}
+
+    # -- state ------------------------------------------------------------------
+    def tool_pose(self, range_in: float) -> np.ndarray:
+        """Nominal aimed tool pose (4x4, install frame) at a range [in] (paper §5.1)."""
+        truss = self.plan.truss
+        strut = self.scene.install.strut
+        return truss.local_pose(strut, truss.tool_pose(strut, range_in, aim=True))
+
+    def set_pose(self, pose: np.ndarray) -> None:
+        """Put the wrist (tool frame) at a 4x4 pose in the install frame."""
+        import mujoco
+
+        q = np.zeros(4)
+        mujoco.mju_mat2Quat(q, np.ascontiguousarray(pose[:3, :3], dtype=float).reshape(-1))
+        self.data.mocap_pos[self._wrist_mocap] = pose[:3, 3]
+        self.data.mocap_quat[self._wrist_mocap] = q
+        mujoco.mj_forward(self.model, self.data)
+
+    def set_intensity(self, intensity: float) -> None:
+        """Relative housing light intensity (1.0 = the fixed level suiting 12 in, paper §7)."""
+        if not (np.isfinite(intensity) and intensity >= 0):
+            raise ValueError(f"intensity must be >= 0, got {intensity!r}")
+        d, s, a = self._light0
+        self.model.light_diffuse[:] = d * intensity
+        self.model.light_specular[:] = s * intensity
+        self.model.light_ambient[:] = a * intensity
+        self.intensity = float(intensity)
+
+    def target_frame(self, side: str) -> dict[str, np.ndarray]:
+        """Nominal (unfabricated) target frame of a side in the install frame.
+
+        Read from the compiled dots as the scene placed them (deflected node,
+        sagged movable receptacle), before any fabrication offset.
+
+        Returns:
+            Dict with ``centre`` (3,), ``u``, ``v``, ``normal`` (3,) and
+            ``dots`` (5, 3) [m].
+        """
+        return self._frames[side]
+
+    def set_fabrication(self, side: str, dot_offsets: np.ndarray | None = None,
+                        mask_shift: np.ndarray | None = None) -> None:
+        """Displace a target's dots in the model (paper §3, §7 fabrication errors).
+
+        Args:
+            side: ``"l"`` or ``"r"``.
+            dot_offsets: (5, 2) per-dot offsets in the target's (u, v) [m]
+                (dot-location errors of the hand-laid tape); zeros if None.
+            mask_shift: (2,) shift of the whole laminated mask in (u, v) [m]:
+                the dots (holes) and the mask move together; zeros if None.
+        """
+        import mujoco
+
+        m, d = self.model, self.data
+        ids = self._dots[side]
+        n = len(ids)
+        off = np.zeros((n, 2)) if dot_offsets is None else np.asarray(dot_offsets, float).reshape(n, 2)
+        shift = np.zeros(2) if mask_shift is None else np.asarray(mask_shift, float).reshape(2)
+        fr = self._frames[side]
+        body = m.geom_bodyid[ids[0]]
+        r_body = d.xmat[body].reshape(3, 3)
+        uv = off + shift
+        world = uv[:, :1] * fr["u"] + uv[:, 1:] * fr["v"]
+        m.geom_pos[ids] = self._geom_pos0[ids] + world @ r_body  # world -> body: R^T w
+        mask_w = shift[0] * fr["u"] + shift[1] * fr["v"]
+        m.geom_pos[self._mask[side]] = self._geom_pos0[self._mask[side]] + r_body.T @ mask_w
+        mujoco.mj_forward(m, d)
+
+    def camera(self, side: str) -> tuple[np.ndarray, np.ndarray]:
+        """Camera optical centre and OpenCV axes (columns) in the install frame."""
+        return camera_pose(self.model, self.data, f"cam_{side}")
+
+    def expected(self, side: str, cam_pos: np.ndarray, cam_rot: np.ndarray) -> list:
+        """Database expectations of every receptacle of a side's node (undeflected).
+
+        Args:
+            side: ``"l"`` or ``"r"``.
+            cam_pos: Camera position the system believes it has [m].
+            cam_rot: Its believed orientation (columns = OpenCV axes).
+
+        Returns:
+            List of :class:`~asal_batch.sensing.pipeline.ExpectedTarget`, the
+            own receptacle named ``"own"``.
+        """
+        import mujoco
+
+        truss = self.plan.truss
+        strut = self.scene.install.strut
+        node = self.sides[side]
+        wrist = self.data.xpos[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "wrist")]
+        out = []
+        for s in truss.struts_at(node):
+            rec = truss.receptacle(s, node)
+            centre = self.scene.to_local(rec.target_centre)
+            out.append(P.expected_from_world(
+                self.scene.to_local(rec.target_dots()), cam_pos, cam_rot, self.lens,
+                midpoint_distance=float(np.linalg.norm(centre - wrist)),
+                name="own" if s == strut else f"{truss.node_names[node]}/{s}"))
+        return out
+
+    def dots_camera(self, side: str) -> np.ndarray:
+        """Rendered (fabricated) dot centres of a side's target in its camera frame (5, 3) [m]."""
+        pos, rot = self.camera(side)
+        return (self.data.geom_xpos[self._dots[side]] - pos) @ rot
+
+    # -- rendering --------------------------------------------------------------
+    def _render(self, cam: str) -> np.ndarray:
+        import mujoco
+
+        # MuJoCo's OpenGL renderer lights a scene with at most 8 lights, the
+        # headlight included: with both housings on (10 lights) the last three
+        # of the right housing were dropped and its target rendered at half
+        # brightness. Only the rendering camera's housing is lit; the other one
+        # is 1.85 m away and adds nothing to this image.
+        side = cam[-1]
+        self.model.light_active[:] = self._light_side == side
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, C.IMAGE_HEIGHT_PX, C.IMAGE_WIDTH_PX)
+        self._renderer.update_scene(self.data, camera=cam, scene_option=self._opt)
+        return self._renderer.render().copy()
+
+    def radiance(self, side: str, headroom: float = 16.0) -> np.ndarray:
+        """Linear radiance (H, W, 3) of a camera, values above 8-bit white kept.
+
+        As :func:`asal_batch.render.render_radiance` (bracketed second take with
+        every light dimmed by ``headroom``), but with a persistent renderer and
+        the second take only when some pixel clipped.
+        """
+        cam = f"cam_{side}"
+        normal = self._render(cam)
+        lo = normal.astype(np.float32) / 255.0
+        clipped = normal >= 254
+        if not clipped.any():
+            return lo
+        m = self.model
+        hl = m.vis.headlight
+        saved = [m.light_diffuse.copy(), m.light_specular.copy(), m.light_ambient.copy(),
+                 np.array(hl.diffuse), np.array(hl.specular), np.array(hl.ambient)]
+        try:
+            m.light_diffuse[:] = saved[0] / headroom
+            m.light_specular[:] = saved[1] / headroom
+            m.light_ambient[:] = saved[2] / headroom
+            hl.diffuse, hl.specular, hl.ambient = saved[3] / headroom, saved[4] / headroom, saved[5] / headroom
+            dim = self._render(cam)
+        finally:
+            m.light_diffuse[:], m.light_specular[:], m.light_ambient[:] = saved[:3]
+            hl.diffuse, hl.specular, hl.ambient = saved[3], saved[4], saved[5]
+        return np.where(clipped, dim.astype(np.float32) * (headroom / 255.0), lo)
+
+    def close(self) -> None:
+        """Free the renderer (its GL context)."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _frame_from_dots(dots: np.ndarray) -> dict[str, np.ndarray]:
+    """Target frame from its five dot centres (TARGET_DOTS_IN order)."""
+    dots = np.asarray(dots, dtype=float)
+    centre = dots[:4].mean(axis=0)  # the corners are symmetric about the target centre
+    u = (dots[1] - dots[0]) + (dots[2] - dots[3])
+    u = u / np.linalg.norm(u)
+    v = (dots[3] - dots[0]) + (dots[2] - dots[1])
+    v = v - np.dot(v, u) * u
+    v = v / np.linalg.norm(v)
+    return {"centre": centre, "u": u, "v": v, "normal": np.cross(u, v), "dots": dots.copy()}
+
+
+def make_shooter(plan, install: int = DEFAULT_INSTALL, lens: str = C.DEFAULT_LENS):
+    """A cached renderer of an install at (range [in], intensity, yaw [deg]).
+
+    The helper of the pipeline tests (tests/test_vision_pipeline.py): the tool
+    at its aimed pose at ``range_in``, yawed by ``yaw_deg`` about its Z axis,
+    lights at ``intensity``, perfect targets, shadows off.
+
+    Args:
+        plan: The resolved assembly plan.
+        install: Install number.
+        lens: Lens key.
+
+    Returns:
+        ``shoot(range_in, intensity, yaw_deg=0.0) -> dict`` with ``scene``,
+        ``radiance`` ({camera: (H, W, 3) float32}) and ``cams``: per camera
+        with a receptacle, ``centre`` (true target centre, camera frame, m),
+        ``dots_px`` (true dot image points (5, 2)) and ``expected`` (database
+        expectations of every receptacle of that node, from the true camera
+        pose; the own one named ``"own"``).
+    """
+    shooter = InstallShooter(plan, install, lens)
+
+    @functools.cache
+    def _shoot(range_in: float, intensity: float, yaw_deg: float = 0.0):
+        pose = shooter.tool_pose(range_in).copy()
+        if yaw_deg:
+            c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
+            pose[:3, :3] = pose[:3, :3] @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        shooter.set_pose(pose)
+        shooter.set_intensity(intensity)
+        shot = {"scene": shooter.scene, "radiance": {}, "cams": {}}
+        k = P.camera_matrix(lens)
+        for side in ("l", "r"):
+            shot["radiance"][f"cam_{side}"] = shooter.radiance(side)
+        for side in shooter.sides:
+            pos, rot = shooter.camera(side)
+            dots_c = shooter.dots_camera(side)
+            dots_px = dots_c[:, :2] / dots_c[:, 2:] * k[0, 0] + k[:2, 2]
+            shot["cams"][f"cam_{side}"] = {"centre": dots_c[:4].mean(axis=0), "dots_px": dots_px,
+                                           "expected": shooter.expected(side, pos, rot)}
+        return shot
+
+    _shoot.shooter = shooter
+    return _shoot
+
+
+# ---------------------------------------------------------------------------
+# The rendering loop
+# ---------------------------------------------------------------------------
+def _rotation(rx: float, ry: float, rz: float) -> np.ndarray:
+    """Rotation matrix of small angles about x, y, z [rad] (applied z y x)."""
+    cx, sx, cy, sy, cz, sz = math.cos(rx), math.sin(rx), math.cos(ry), math.sin(ry), math.cos(rz), math.sin(rz)
+    mx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    my = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    mz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return mz @ my @ mx
+
+
+def _image_rows(shooter: InstallShooter, cell: Cell, cell_index: int, image: int, seed: int) -> list[dict]:
+    """Render one perturbed pose of a cell (both cameras) and run the pipeline on each image."""
+    from asal_batch.sensing import ccd
+    from asal_batch.sensing.noise import target_angles
+
+    # Every draw of an image depends on (seed, cell, image) only: any image can be
+    # re-rendered alone, whatever order or process rendered the others.
+    rng = np.random.default_rng([int(seed), int(cell_index), int(image)])
+    d_pos = rng.normal(0.0, POSE_SIGMA_IN * C.INCH, 3)
+    d_rot = np.radians(rng.normal(0.0, POSE_ROT_SIGMA_DEG, 3))
+    fab = {}
+    for side in ("l", "r"):
+        dots = rng.normal(0.0, cell.dot_sigma_in * C.INCH, (len(C.TARGET_DOTS_IN), 2))
+        mask = rng.normal(0.0, cell.mask_sigma_in * C.INCH, 2)
+        fab[side] = (dots, mask)
+    ccd_rng = np.random.default_rng(rng.integers(2**63))
+    sides = [s for s in ("l", "r") if s in shooter.sides]
+    for side in sides:
+        shooter.set_fabrication(side, *fab[side])
+    shooter.set_intensity(cell.intensity)
+    nominal = shooter.tool_pose(cell.range_in)
+    # The system's belief: the nominal pose; the database expectations come from it.
+    shooter.set_pose(nominal)
+    belief = {side: shooter.camera(side) for side in sides}
+    pose = nominal.copy()
+    pose[:3, :3] = nominal[:3, :3] @ _rotation(*d_rot)
+    pose[:3, 3] = nominal[:3, 3] + nominal[:3, :3] @ d_pos
+    shooter.set_pose(pose)
+    rows = []
+    for side in sides:
+        expected = shooter.expected(side, *belief[side])
+        pos, rot = shooter.camera(side)
+        fr = shooter.target_frame(side)
+        p_c = (fr["centre"] - pos) @ rot
+        u_c, v_c, n_c = fr["u"] @ rot, fr["v"] @ rot, fr["normal"] @ rot
+        t0 = time.perf_counter()
+        rad = shooter.radiance(side)
+        t1 = time.perf_counter()
+        img = ccd.expose(rad, rng=ccd_rng)
+        t2 = time.perf_counter()
+        res = P.estimate_pose(img, cell.lens, expected=expected)
+        t3 = time.perf_counter()
+        ei = res.patterns[res.chosen].expected_index if res.ok and res.chosen >= 0 else -1
+        own = bool(res.ok and ei >= 0 and expected[ei].name == "own")
+        true_ang = np.asarray(target_angles(n_c, u_c), dtype=float)
+        row = {
+            "cell": cell.name, "split": cell.split, "range_in": cell.range_in, "lighting": cell.lighting,
+            "light": cell.light_label, "fixed_level": cell.level if cell.lighting == "fixed" else np.nan,
+            "intensity": cell.intensity, "dot_sigma_in": cell.dot_sigma_in, "mask_sigma_in": cell.mask_sigma_in,
+            "lens": cell.lens, "side": side, "image": image, "shadow_scale": 0.0,
+            "status": res.status, "detected": bool(own), "wrong_target": bool(res.ok and not own),
+            "saturated": bool(res.saturated), "n_blobs": len(res.blobs), "n_patterns": len(res.patterns),
+            "reproj_px": float(res.reproj_err_px[0]) if res.ok else np.nan,
+            "angles_ambiguous": bool(res.angles_ambiguous) if res.ok else False,
+            "t_render_s": t1 - t0, "t_ccd_s": t2 - t1, "t_pipeline_s": t3 - t2,
+        }
+        for j, ax in enumerate(AXES):
+            row[f"true_{ax}_m"] = p_c[j]
+            row[f"u_cam_{ax}"], row[f"v_cam_{ax}"], row[f"n_cam_{ax}"] = u_c[j], v_c[j], n_c[j]
+            row[f"est_{ax}_m"] = float(res.position[j]) if own else np.nan
+            row[f"err_{ax}_in"] = float(res.position[j] - p_c[j]) / C.INCH if own else np.nan
+        for j, nm in enumerate(("roll", "pitch", "yaw")):
+            row[f"true_{nm}_rad"] = true_ang[j]
+            row[f"est_{nm}_rad"] = float(res.angles[0][j]) if own else np.nan
+        dots, mask = fab[side]
+        for j in range(len(dots)):
+            row[f"dot{j}_du_m"], row[f"dot{j}_dv_m"] = dots[j]
+        row["mask_du_m"], row["mask_dv_m"] = mask
+        for j, nm in enumerate(("dx", "dy", "dz")):
+            row[f"pose_{nm}_in"] = d_pos[j] / C.INCH
+        for j, nm in enumerate(("rx", "ry", "rz")):
+            row[f"pose_{nm}_deg"] = math.degrees(d_rot[j])
+        rows.append(row)
+    return rows
+
+
+def render_images(cells: Sequence[Cell], images_per_cell: int, seed: int = 0, progress: bool = True,
+                  plan=None, install: int = DEFAULT_INSTALL):
+    """Render, expose and run the pipeline on every image of the grid.
+
+    Args:
+        cells: The grid.
+        images_per_cell: Perturbed poses per cell (each gives one image per
+            camera side with a receptacle).
+        seed: Seed of all draws.
+        progress: Show a tqdm bar on stderr.
+        plan: Assembly plan (the default plan if None).
+        install: Install number.
+
+    Returns:
+        ``(images, wall_s)``: the per-image DataFrame and the loop's wall time.
+    """
+    import pandas as pd
+    from tqdm import tqdm
+
+    if plan is None:
+        from asal_batch.truss.script import load_plan
+
+        plan = load_plan()
+    rows: list[dict] = []
+    shooters: dict[str, InstallShooter] = {}
+    t0 = time.perf_counter()
+    try:
+        with tqdm(total=len(cells) * images_per_cell, desc="render+ccd+pipeline", unit="pose",
+                  file=sys.stderr, disable=not progress) as bar:
+            for ci, cell in enumerate(cells):
+                if cell.lens not in shooters:
+                    shooters[cell.lens] = InstallShooter(plan, install, cell.lens)
+                for k in range(images_per_cell):
+                    rows.extend(_image_rows(shooters[cell.lens], cell, ci, k, seed))
+                    bar.update(1)
+    finally:
+        for sh in shooters.values():
+            sh.close()
+    return pd.DataFrame(rows), time.perf_counter() - t0
+
+
+# ---------------------------------------------------------------------------
+# Model predictions and cell summaries
+# ---------------------------------------------------------------------------
+def add_predictions(images, params_by_label: dict):
+    """Add the statistical model's per-image prediction columns.
+
+    For each ``label -> (params, use_shape)``: ``model_<label>_p_det`` (the
+    detection probability), ``model_<label>_mean_<ax>_in`` and
+    ``model_<label>_sd_<ax>_in`` (the error's mean and std per camera axis).
+
+    Args:
+        images: The per-image table (modified copy returned).
+        params_by_label: ``{label: (NoiseModelParams, use_shape)}``.
+
+    Returns:
+        The table with the columns added.
+    """
+    from asal_batch.sensing import calibrate as K
+
+    out = images.copy()
+    batch = K.batch_from_table(out)
+    for label, (params, use_shape) in params_by_label.items():
+        mo = K.image_moments(params, batch, use_shape)
+        out[f"model_{label}_p_det"] = np.asarray(mo.p_detect, float)
+        mean = np.asarray(mo.mean, float) / C.INCH
+        sd = np.asarray(mo.sigma, float) / C.INCH
+        for j, ax in enumerate(AXES):
+            out[f"model_{label}_mean_{ax}_in"] = mean[:, j]
+            out[f"model_{label}_sd_{ax}_in"] = sd[:, j]
+    return out
+
+
+def _spread_ci(sd: float, n: int, level: float = 0.9) -> tuple[float, float]:
+    """Confidence interval of a normal std from a sample std of n values."""
+    from scipy import stats
+
+    if n < 2 or not np.isfinite(sd):
+        return (np.nan, np.nan)
+    a = (1.0 - level) / 2.0
+    lo = sd * math.sqrt((n - 1) / stats.chi2.ppf(1.0 - a, n - 1))
+    hi = sd * math.sqrt((n - 1) / stats.chi2.ppf(a, n - 1))
+    return lo, hi
+
+
+def summarise_cells(images, labels: Sequence[str]):
+    """Per cell and camera side: the pipeline beside each model's prediction.
+
+    Pipeline: detection (own target) rate, wrong-target and bled rates, status
+    counts, bias and spread (std, ddof 1) of the error per axis over the
+    detected images. Model: mean detection probability over all images; bias
+    = mean predicted error mean, spread = sqrt(mean predicted variance +
+    variance of the predicted means), both over the detected images (the
+    images the pipeline's statistics are taken on).
+
+    Args:
+        images: Per-image table with prediction columns (:func:`add_predictions`).
+        labels: Model labels to summarise.
+
+    Returns:
+        DataFrame, one row per (cell, side).
+    """
+    import pandas as pd
+
+    keys = ["cell", "side"]
+    factor_cols = ["split", "lens", "range_in", "lighting", "light", "intensity", "dot_sigma_in", "mask_sigma_in"]
+    rows = []
+    for (cell, side), g in images.groupby(keys, sort=False):
+        det = g["detected"].to_numpy(bool)
+        row = {"cell": cell, "side": side}
+        for c in factor_cols:
+            row[c] = g[c].iloc[0]
+        row["mean_depth_in"] = float(g["true_z_m"].mean() / C.INCH)
+        row["n_images"] = len(g)
+        row["n_detected"] = int(det.sum())
+        row["pipe_det_rate"] = float(det.mean())
+        row["pipe_wrong_target_rate"] = float(g["wrong_target"].mean())
+        row["pipe_bled_rate"] = float((g["status"] == "bled").mean())
+        row["statuses"] = " ".join(f"{k}:{v}" for k, v in g["status"].value_counts().items())
+        gd = g[det]
+        for ax in AXES:
+            e = gd[f"err_{ax}_in"].to_numpy(float)
+            row[f"pipe_bias_{ax}_in"] = float(e.mean()) if len(e) else np.nan
+            row[f"pipe_sd_{ax}_in"] = float(e.std(ddof=1)) if len(e) > 1 else np.nan
+        for nm in ("roll", "pitch", "yaw"):
+            a = np.angle(np.exp(1j * (gd[f"est_{nm}_rad"] - gd[f"true_{nm}_rad"]).to_numpy(float)))
+            row[f"pipe_angle_sd_{nm}_deg"] = float(np.degrees(a.std(ddof=1))) if len(a) > 1 else np.nan
+        for lb in labels:
+            row[f"{lb}_p_det"] = float(g[f"model_{lb}_p_det"].mean())
+            base = gd if len(gd) else g
+            for ax in AXES:
+                m = base[f"model_{lb}_mean_{ax}_in"].to_numpy(float)
+                s = base[f"model_{lb}_sd_{ax}_in"].to_numpy(float)
+                row[f"{lb}_bias_{ax}_in"] = float(m.mean())
+                row[f"{lb}_sd_{ax}_in"] = float(math.sqrt(np.mean(s**2) + (m.var() if len(m) > 1 else 0.0)))
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def acceptance_table(cells, label: str = "calibrated"):
+    """The issue's acceptance criteria per cell, side and axis.
+
+    Args:
+        cells: :func:`summarise_cells` output.
+        label: Model label judged.
+
+    Returns:
+        DataFrame, one row per (cell, side) with, per axis, the spread ratio
+        (model / pipeline), its 90 % interval from the pipeline's sample size,
+        the bias difference, pass flags (None where fewer than
+        :data:`MIN_POSES` poses), and the detection difference and pass flag.
+    """
+    import pandas as pd
+
+    rows = []
+    for _, c in cells.iterrows():
+        row = {k: c[k] for k in ("cell", "side", "split", "lens", "range_in", "light", "dot_sigma_in",
+                                 "mask_sigma_in", "n_images", "n_detected")}
+        row["pipe_det_rate"] = c["pipe_det_rate"]
+        row["model_p_det"] = c[f"{label}_p_det"]
+        row["det_diff"] = c[f"{label}_p_det"] - c["pipe_det_rate"]
+        row["det_pass"] = bool(abs(row["det_diff"]) <= DETECTION_TOLERANCE)
+        judged = c["n_detected"] >= MIN_POSES
+        for ax in AXES:
+            sd_p, sd_m = c[f"pipe_sd_{ax}_in"], c[f"{label}_sd_{ax}_in"]
+            ratio = sd_m / sd_p if judged and sd_p > 0 else np.nan
+            lo, hi = _spread_ci(sd_p, int(c["n_detected"])) if judged else (np.nan, np.nan)
+            row[f"pipe_sd_{ax}_in"] = sd_p
+            row[f"model_sd_{ax}_in"] = sd_m
+            row[f"spread_ratio_{ax}"] = ratio
+            # Interval of model / true pipeline spread, from the pipeline's sample.
+            row[f"spread_ratio_{ax}_lo"] = sd_m / hi if judged else np.nan
+            row[f"spread_ratio_{ax}_hi"] = sd_m / lo if judged else np.nan
+            row[f"spread_pass_{ax}"] = bool(abs(ratio - 1.0) <= SPREAD_TOLERANCE) if judged else None
+            db = c[f"{label}_bias_{ax}_in"] - c[f"pipe_bias_{ax}_in"]
+            row[f"bias_diff_{ax}_in"] = db if judged else np.nan
+            row[f"bias_pass_{ax}"] = bool(abs(db) <= BIAS_TOLERANCE_IN) if judged else None
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def acceptance_summary(acc) -> dict[str, tuple[int, int]]:
+    """``{criterion: (passed, judged)}`` over the rows of an acceptance table."""
+    out = {"detection": (int(acc["det_pass"].sum()), len(acc))}
+    for ax in AXES:
+        for kind in ("spread", "bias"):
+            col = acc[f"{kind}_pass_{ax}"].dropna()
+            out[f"{kind} {ax}"] = (int(sum(bool(v) for v in col)), len(col))
+    return out
+
+
+# ---------------------------------------------------------------------------
+# Figures
+# ---------------------------------------------------------------------------
+def _figures(images, cells, out: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from scipy import stats
+
+    files = []
+    det = images[images["detected"]]
+    rng = np.random.default_rng(0)
+    # 1. per-axis error histograms and QQ plots (pipeline vs model).
+    fig, axs = plt.subplots(2, 3, figsize=(13, 7.5))
+    for j, ax in enumerate(AXES):
+        e = det[f"err_{ax}_in"].to_numpy(float)
+        a = axs[0, j]
+        if len(e):
+            samples = {}
+            for lb in ("default", "calibrated"):
+                m = det[f"model_{lb}_mean_{ax}_in"].to_numpy(float)
+                s = det[f"model_{lb}_sd_{ax}_in"].to_numpy(float)
+                samples[lb] = m + s * rng.standard_normal(len(m))
+            lim = np.nanpercentile(np.abs(np.concatenate([e, samples["calibrated"]])), 99) * 1.2 or 1e-3
+            bins = np.linspace(-lim, lim, 41)
+            a.hist(e, bins=bins, histtype="stepfilled", alpha=0.4, label="pipeline (rendered)", density=True)
+            a.hist(samples["calibrated"], bins=bins, histtype="step", lw=1.8, label="model, calibrated", density=True)
+            a.hist(np.clip(samples["default"], -lim, lim), bins=bins, histtype="step", lw=1.2, ls="--",
+                   label="model, default (clipped)", density=True)
+            z = (e - det[f"model_calibrated_mean_{ax}_in"].to_numpy(float)) / det[
+                f"model_calibrated_sd_{ax}_in"].to_numpy(float)
+            q = np.sort(z)
+            th = stats.norm.ppf((np.arange(1, len(q) + 1) - 0.5) / len(q))
+            axs[1, j].plot(th, q, ".", ms=3)
+            axs[1, j].plot([-4, 4], [-4, 4], "k-", lw=0.8)
+            axs[1, j].set_ylim(-8, 8)
+        a.set_title(f"error, {AXIS_LABELS[ax]} [in]")
+        a.legend(fontsize=7)
+        axs[1, j].set_title(f"QQ: (error - model mean) / model sd, {ax}")
+        axs[1, j].set_xlabel("normal quantile")
+        axs[1, j].set_ylabel("standardised pipeline error (calibrated model)")
+    fig.suptitle("Pipeline errors on rendered images vs the statistical model (all detected images)")
+    fig.tight_layout()
+    fig.savefig(out / "errors_hist_qq.png", dpi=110)
+    plt.close(fig)
+    files.append("errors_hist_qq.png")
+
+    # 2. detection rate vs range per lighting mode (baseline fabrication).
+    base = cells[(cells["dot_sigma_in"] == BASELINE_FAB[0]) & (cells["mask_sigma_in"] == BASELINE_FAB[1])]
+    panels = sorted({(r.lens, r.side) for r in base.itertuples()})
+    fig, axs = plt.subplots(1, max(len(panels), 1), figsize=(4.5 * max(len(panels), 1), 4), squeeze=False)
+    for a, (lens, side) in zip(axs[0], panels):
+        sub = base[(base["lens"] == lens) & (base["side"] == side)]
+        for i, (light, g) in enumerate(sub.groupby("light")):
+            g = g.sort_values("range_in")
+            col = f"C{i}"
+            a.plot(g["range_in"], g["pipe_det_rate"], "o", color=col, label=f"{light}: pipeline")
+            a.plot(g["range_in"], g["calibrated_p_det"], "-", color=col, label=f"{light}: model (cal.)")
+            a.plot(g["range_in"], g["default_p_det"], ":", color=col)
+        a.set_title(f"{lens}, {'left' if side == 'l' else 'right'} camera")
+        a.set_xlabel("range [in]")
+        a.set_ylabel("detection + identification rate")
+        a.set_ylim(-0.05, 1.05)
+        a.invert_xaxis()
+    if panels:
+        axs[0][0].legend(fontsize=7)
+    fig.suptitle("Detection vs range per lighting mode (dotted: default model)")
+    fig.tight_layout()
+    fig.savefig(out / "detection_vs_range.png", dpi=110)
+    plt.close(fig)
+    files.append("detection_vs_range.png")
+
+    # 3. spread vs range per axis (variable light), one line per fabrication level.
+    var = cells[(cells["lighting"] == "variable") & (cells["n_detected"] >= 2)]
+    lenses = sorted(var["lens"].unique()) or ["12mm"]
+    fig, axs = plt.subplots(len(lenses), 3, figsize=(13, 3.8 * len(lenses)), squeeze=False)
+    for li, lens in enumerate(lenses):
+        sub = var[var["lens"] == lens]
+        for j, ax in enumerate(AXES):
+            a = axs[li, j]
+            for i, ((dot, mask, side), g) in enumerate(sub.groupby(["dot_sigma_in", "mask_sigma_in", "side"])):
+                g = g.sort_values("range_in")
+                col = f"C{i}"
+                lab = f"dot {dot:.2f} mask {mask:.2f} {side}"
+                a.plot(g["range_in"], g[f"pipe_sd_{ax}_in"], "o", color=col, label=lab)
+                a.plot(g["range_in"], g[f"calibrated_sd_{ax}_in"], "-", color=col)
+            a.set_yscale("log")
+            a.set_title(f"{lens}: spread, {AXIS_LABELS[ax]}")
+            a.set_xlabel("range [in]")
+            a.set_ylabel("std [in] (dots: pipeline, lines: model cal.)")
+            a.invert_xaxis()
+        axs[li, 0].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(out / "spread_vs_range.png", dpi=110)
+    plt.close(fig)
+    files.append("spread_vs_range.png")
+    return files
+
+
+# ---------------------------------------------------------------------------
+# Reports
+# ---------------------------------------------------------------------------
+def _fmt(x, digits: int = 4) -> str:
+    if x is None or (isinstance(x, float) and not np.isfinite(x)):
+        return "-"
+    if isinstance(x, (bool, np.bool_)):
+        return "pass" if x else "FAIL"
+    if isinstance(x, (int, np.integer)):
+        return str(int(x))
+    if isinstance(x, (float, np.floating)):
+        return f"{x:.{digits}g}"
+    return str(x)
+
+
+def _markdown(df, columns: Sequence[str], headers: Sequence[str] | None = None, digits: int = 4) -> str:
+    headers = list(headers or columns)
+    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    for _, r in df.iterrows():
+        lines.append("| " + " | ".join(_fmt(r[c], digits) for c in columns) + " |")
+    return "\n".join(lines)
+
+
+def _cells_md(cells) -> str:
+    out = ["# Validation cells: pipeline on rendered images vs the statistical model", "",
+           ("One row per cell and camera side. Errors in the camera frame [in] (x right, y down, "
+           "z = range); pipeline statistics over the images where it reported the own target. "
+           "`det`: detection + identification rate (pipeline) or mean probability (model); "
+           "`default`: NoiseModelParams() as the batch runs use it (no fabrication shape terms); "
+           "`cal`: calibrated parameters with the fabrication shape terms."), ""]
+    cols = ["cell", "side", "split", "n_images", "pipe_det_rate", "default_p_det", "calibrated_p_det",
+            "pipe_wrong_target_rate"]
+    heads = ["cell", "side", "split", "n", "det pipe", "det default", "det cal", "wrong tgt"]
+    for ax in AXES:
+        cols += [f"pipe_bias_{ax}_in", f"calibrated_bias_{ax}_in", f"pipe_sd_{ax}_in", f"calibrated_sd_{ax}_in",
+                 f"default_sd_{ax}_in"]
+        heads += [f"bias {ax} pipe", f"bias {ax} cal", f"sd {ax} pipe", f"sd {ax} cal", f"sd {ax} default"]
+    out.append(_markdown(cells, cols, heads, 3))
+    out += ["", "Status counts per cell:", ""]
+    out.append(_markdown(cells, ["cell", "side", "statuses"]))
+    return "\n".join(out) + "\n"
+
+
+def _acceptance_md(acc, title: str) -> str:
+    cols = ["cell", "side", "n_detected", "pipe_det_rate", "model_p_det", "det_pass"]
+    heads = ["cell", "side", "n det", "det pipe", "det model", "det"]
+    for ax in AXES:
+        cols += [f"pipe_sd_{ax}_in", f"model_sd_{ax}_in", f"spread_ratio_{ax}", f"spread_pass_{ax}",
+                 f"bias_diff_{ax}_in", f"bias_pass_{ax}"]
+        heads += [f"sd {ax} pipe", f"sd {ax} model", f"ratio {ax}", f"spread {ax}", f"dbias {ax}", f"bias {ax}"]
+    return f"### {title}\n\n" + _markdown(acc, cols, heads, 3) + "\n"
+
+
+def _summary_md(summ: dict) -> str:
+    lines = ["| criterion | passed | judged |", "|---|---|---|"]
+    for k, (p, n) in summ.items():
+        lines.append(f"| {k} | {p} | {n} |")
+    return "\n".join(lines)
+
+
+def _calibration_md(res, acc_cal, acc_def, acc_fit, images, res_ns, acc_ns) -> str:
+    from asal_batch.sensing.noise import NoiseModelParams
+
+    default = NoiseModelParams()
+    fit_r = sorted(set(images.loc[images["split"] == "fit", "range_in"]), reverse=True)
+    held_r = sorted(set(images.loc[images["split"] == "held_out", "range_in"]), reverse=True)
+    out = ["# Calibration of the statistical camera model", "",
+           ("Maximum likelihood (optax Adam on the mean negative log-likelihood per image; the likelihood is "
+           "documented in `asal_batch/sensing/calibrate.py`) on the *fit* part of the grid, checked on the "
+           "*held-out* part."), "",
+           (f"- fit ranges [in]: {', '.join(f'{r:g}' for r in fit_r)}; held-out ranges [in]: "
+           f"{', '.join(f'{r:g}' for r in held_r)} (every lighting, fabrication, lens and side at each)."),
+           (f"- images in the fit: {res.n_images} ({res.n_detected} with a pose of the own target); "
+           f"held-out images: {int((images['split'] == 'held_out').sum())}."),
+           f"- mean NLL per image: {res.nll_start:.4f} at the start, {res.nll_end:.4f} fitted.",
+           "- written to `noise_params.json` (flat `{name: value}`, `NoiseModelParams.load_json`).", "",
+           "## Parameters", "",
+           "| parameter | default | start | fitted | fitted? | why |", "|---|---|---|---|---|---|"]
+    for name in NoiseModelParams.field_names():
+        d, s, f = getattr(default, name), getattr(res.start, name), getattr(res.params, name)
+        why = res.reasons.get(name, "kept: not identified by these images")
+        out.append(f"| {name} | {d:.5g} | {s:.5g} | {f:.5g} | {'yes' if name in res.names else 'no'} | {why} |")
+    out += ["", ("Lengths in metres as in `NoiseModelParams`. The fabrication shape terms (`fab_scale_gain`, "
+            "`fab_aniso_gain`, `fab_fit_*`, `fab_noise_*`) act only when the sensor is given `fab_shape` "
+            "(`noise.fabrication_terms` of per-dot offsets)."), "",
+            "## Acceptance (held-out cells)", "",
+            (f"Criteria: per-axis spread within {SPREAD_TOLERANCE:.0%} (|model sd / pipeline sd - 1|), bias "
+            f"within {BIAS_TOLERANCE_IN} in, detection probability within {DETECTION_TOLERANCE}. Spread and "
+            f"bias are judged where the pipeline gave at least {MIN_POSES} poses. The spread ratio's 90 % "
+            "interval from the pipeline's sample size is in `acceptance.csv` (`spread_ratio_*_lo/hi`): with "
+            "few images per cell a 20 % criterion is at the edge of what the sample resolves."), "",
+            "Calibrated parameters:", "", _summary_md(acceptance_summary(acc_cal)), "",
+            "Default parameters (for comparison):", "", _summary_md(acceptance_summary(acc_def)), "",
+            ("Calibrated without the fabrication shape terms (`noise_params_no_shape.json`, for batch runs "
+             "that do not pass `fab_shape`; mean NLL per image "
+             f"{res_ns.nll_start:.4f} -> {res_ns.nll_end:.4f}):"), "",
+            _summary_md(acceptance_summary(acc_ns)), "",
+            ("**Use `noise_params.json` only with `fab_shape`**: its pixel-noise terms are tiny because the "
+             "shape terms carry the fabrication's range error; without `fab_shape` it would make the batch "
+             "runs far more accurate than the pipeline. Without `fab_shape` use `noise_params_no_shape.json`."),
+            "",
+            "Calibrated parameters on the fit cells (in-sample):", "", _summary_md(acceptance_summary(acc_fit)), "",
+            _acceptance_md(acc_cal, "Held-out cells, calibrated parameters"), "",
+            _acceptance_md(acc_def, "Held-out cells, default parameters"), "",
+            _acceptance_md(acc_ns, "Held-out cells, calibrated without the shape terms"), "",
+            "## Parameters of the fit without the shape terms", "",
+            "| parameter | fitted | fitted? |", "|---|---|---|"]
+    for name in NoiseModelParams.field_names():
+        out.append(f"| {name} | {getattr(res_ns.params, name):.5g} | {'yes' if name in res_ns.names else 'no'} |")
+    out += [
+    ]
+    return "\n".join(out) + "\n"
+
+
+def _machine() -> dict:
+    info = {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
+            "MUJOCO_GL": os.environ.get("MUJOCO_GL", ""), "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "")}
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    info["cpu"] = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        info["load_average"] = " ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        pass
+    try:
+        import mujoco
+
+        info["mujoco"] = mujoco.__version__
+    except ImportError:
+        pass
+    return info
+
+
+def _performance_md(images, wall_s: float, machine: dict, load_start: str, stages: dict) -> str:
+    n = len(images)
+    per = {k: float(images[k].mean()) for k in ("t_render_s", "t_ccd_s", "t_pipeline_s")}
+    lines = ["# Performance: render + CCD + pipeline", "",
+             (f"- images: {n} ({n // max(images['side'].nunique(), 1)} poses x cameras), "
+             f"{C.IMAGE_WIDTH_PX} x {C.IMAGE_HEIGHT_PX} px, shadows off, one process"),
+             (f"- wall time of the rendering loop: {wall_s:.1f} s -> **{n / wall_s:.2f} images/s** "
+             f"({wall_s / max(n, 1) * 1000:.0f} ms per image, scene updates and bookkeeping included)"),
+             (f"- mean per image: render (HDR radiance, second take only when clipped) "
+             f"{per['t_render_s'] * 1000:.0f} ms, CCD model {per['t_ccd_s'] * 1000:.0f} ms, pipeline "
+             f"{per['t_pipeline_s'] * 1000:.0f} ms"),
+             (f"- pipeline time, 95th percentile: {images['t_pipeline_s'].quantile(0.95) * 1000:.0f} ms "
+             "(many blobs: other targets of the node in view)"), "",
+             "## Stages [s]", ""]
+    lines += [f"- {k}: {v:.1f}" for k, v in stages.items()]
+    lines += ["", "## Machine", ""]
+    lines += [f"- {k}: {v}" for k, v in machine.items()]
+    lines.append(f"- load average at the start: {load_start}")
+    lines += ["", ("The load average counts other jobs sharing the machine: the numbers are what this run got, "
+              "not the hardware's best.")]
+    return "\n".join(lines) + "\n"
+
+
+def matched_comparison_section(out_dir, quick: bool, seed: int, plan=None, progress: bool = True) -> str:
+    """The optional matched-episode comparison (``asal_batch.vision_episode``).
+
+    Args:
+        out_dir: Report folder (the module writes its own files there).
+        quick: Its smoke size.
+        seed: Study seed.
+        plan: Passed on when the function accepts a ``plan`` keyword.
+        progress: Passed on when it accepts a ``progress`` keyword.
+
+    Returns:
+        Markdown: the module's ``matched_comparison(out_dir, quick, seed)``
+        text, or a note that the module (or the function) is absent.
+    """
+    import importlib
+    import inspect
+
+    try:
+        mod = importlib.import_module("asal_batch.vision_episode")
+    except ModuleNotFoundError as exc:
+        if exc.name in ("asal_batch.vision_episode",):
+            return ("## Matched episodes (vision sensor vs statistical sensor)\n\n"
+                    "Not run: the module `asal_batch.vision_episode` is absent.\n")
+        raise
+    fn = getattr(mod, "matched_comparison", None)
+    if fn is None:
+        return ("## Matched episodes (vision sensor vs statistical sensor)\n\n"
+                "Not run: `asal_batch.vision_episode` defines no `matched_comparison`.\n")
+    extra = {}
+    try:
+        accepted = inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        accepted = {}
+    if "plan" in accepted and plan is not None:
+        extra["plan"] = plan
+    if "progress" in accepted:
+        extra["progress"] = progress
+    text = fn(str(out_dir), quick, seed, **extra)
+    return str(text) if text.lstrip().startswith("#") else "## Matched episodes\n\n" + str(text)
+
+
+# ---------------------------------------------------------------------------
+# The study
+# ---------------------------------------------------------------------------
+def run_validation(out_dir, quick: bool = False, seed: int = 0, progress: bool = True,
+                   images_per_cell: int | None = None, grid: str | None = None, steps: int = 1500,
+                   plan=None, matched: bool | None = None) -> dict:
+    """Run the validation study and write its report.
+
+    Args:
+        out_dir: Report folder (created).
+        quick: The small grid (:data:`GRIDS` ``"quick"``: 12 mm lens, four
+            ranges, a minute or two on two cores) instead of the full one.
+        seed: Seed of every draw.
+        progress: tqdm bar on stderr over the rendering loop.
+        images_per_cell: Perturbed poses per cell (the grid's default if None).
+        grid: Grid preset overriding ``quick`` (``"tiny"`` for tests).
+        steps: Adam steps of the calibration.
+        plan: Assembly plan (the default plan if None).
+        matched: Run the matched-episode hook (``asal_batch.vision_episode``);
+            None: run it except on the ``"tiny"`` grid (tests).
+
+    Returns:
+        Dict with ``out_dir``, ``files`` (written, relative), ``n_images``,
+        ``images_per_s``, ``params`` (the calibrated NoiseModelParams),
+        ``calibration`` (the CalibrationResult), ``acceptance`` (criterion ->
+        (passed, judged) on the held-out cells, calibrated) and
+        ``acceptance_default`` (the same for the default parameters),
+        ``params_no_shape`` / ``acceptance_no_shape`` (the fit without the
+        fabrication shape terms).
+    """
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    preset = grid or ("quick" if quick else "full")
+    cells_grid = build_grid(preset)
+    n_per = int(images_per_cell or GRIDS[preset]["images"])
+    if n_per < 1:
+        raise ValueError(f"images_per_cell must be >= 1, got {n_per}")
+    try:
+        load_start = " ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        load_start = "-"
+    if plan is None:
+        from asal_batch.truss.script import load_plan
+
+        plan = load_plan()
+    images, wall = render_images(cells_grid, n_per, seed=seed, progress=progress, plan=plan)
+    if matched is None:
+        matched = preset != "tiny"
+    header = (f"Grid `{preset}`: {len(cells_grid)} cells x {n_per} poses x camera sides = {len(images)} "
+              f"rendered images of install {DEFAULT_INSTALL}, seed {seed}.")
+    return _analyse(images, out, wall, load_start, header, steps=steps, matched=matched,
+                    quick=preset != "full", seed=seed, plan=plan, progress=progress)
+
+
+def reanalyse(images_csv, out_dir, steps: int = 1500) -> dict:
+    """Calibrate and report again from a saved ``images.csv``, without rendering.
+
+    Args:
+        images_csv: ``images.csv`` of an earlier :func:`run_validation`.
+        out_dir: Report folder (may be the same).
+        steps: Adam steps.
+
+    Returns:
+        As :func:`run_validation` (``images_per_s`` from the saved per-image times).
+    """
+    import pandas as pd
+
+    images = pd.read_csv(images_csv)
+    images = images[[c for c in images.columns if not c.startswith("model_")]]
+    for col in ("detected", "wrong_target", "saturated", "angles_ambiguous"):
+        images[col] = images[col].astype(bool)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    wall = float(images[["t_render_s", "t_ccd_s", "t_pipeline_s"]].to_numpy().sum())
+    header = (f"Re-analysis of `{images_csv}`: {len(images)} rendered images (render time: the sum of the "
+              "saved per-image times).")
+    return _analyse(images, out, wall, "-", header, steps=steps, matched=False, quick=True, seed=0)
+
+
+def _analyse(images, out: Path, wall: float, load_start: str, header: str, steps: int, matched: bool,
+             quick: bool, seed: int, plan=None, progress: bool = False) -> dict:
+    """Calibrate on the fit part, predict, summarise, check, plot and write the report."""
+    from asal_batch.sensing import calibrate as K
+    from asal_batch.sensing.noise import NoiseModelParams
+
+    t_stage = time.perf_counter()
+    fit_rows = images[images["split"] == "fit"]
+    res = K.calibrate(fit_rows, out / "noise_params.json", steps=steps)
+    # The same fit for the model without the shape terms: what batch runs that
+    # do not pass fab_shape can load today.
+    res_ns = K.calibrate(fit_rows, out / "noise_params_no_shape.json", steps=steps, use_shape=False)
+    t_cal = time.perf_counter() - t_stage
+    t_stage = time.perf_counter()
+    images = add_predictions(images, {"default": (NoiseModelParams(), False), "calibrated": (res.params, True),
+                                      "no_shape": (res_ns.params, False)})
+    cells = summarise_cells(images, ["default", "calibrated", "no_shape"])
+    held = cells[cells["split"] == "held_out"]
+    acc_cal = acceptance_table(held, "calibrated")
+    acc_def = acceptance_table(held, "default")
+    acc_ns = acceptance_table(held, "no_shape")
+    acc_fit = acceptance_table(cells[cells["split"] == "fit"], "calibrated")
+
+    files = []
+    images.to_csv(out / "images.csv", index=False)
+    cells.to_csv(out / "cells.csv", index=False)
+    acc_cal.assign(model="calibrated").to_csv(out / "acceptance.csv", index=False)
+    (out / "cells.md").write_text(_cells_md(cells), encoding="utf-8")
+    (out / "calibration.md").write_text(_calibration_md(res, acc_cal, acc_def, acc_fit, images, res_ns, acc_ns),
+                                        encoding="utf-8")
+    files += ["images.csv", "cells.csv", "acceptance.csv", "cells.md", "calibration.md", "performance.md",
+              "noise_params.json",
+              "noise_params_no_shape.json"]
+    files += _figures(images, cells, out)
+    t_report = time.perf_counter() - t_stage
+    t_matched = time.perf_counter()
+    if matched:
+        matched_md = matched_comparison_section(out, quick, seed, plan=plan, progress=progress)
+    else:
+        matched_md = ("## Matched episodes (vision sensor vs statistical sensor)\n\n"
+                      "Not run (switched off for this run).\n")
+    t_matched = time.perf_counter() - t_matched
+    summ = acceptance_summary(acc_cal)
+    summ_def = acceptance_summary(acc_def)
+    report = ["# Vision validation study", "",
+              header, "",
+              "- `cells.md` / `cells.csv`: per cell and side, pipeline vs model (default and calibrated)",
+              ("- `calibration.md`, `noise_params.json` (with `fab_shape`), `noise_params_no_shape.json`, "
+               "`acceptance.csv`: the fits, the split, the acceptance table"),
+              "- `images.csv`: one row per rendered image (the calibration's input)",
+              "- `errors_hist_qq.png`, `detection_vs_range.png`, `spread_vs_range.png`: figures",
+              "- `performance.md`: images per second", "",
+              "## Acceptance on the held-out cells", "",
+              "Calibrated (with `fab_shape`, `noise_params.json`):", "", _summary_md(summ), "",
+              "Calibrated without the shape terms (`noise_params_no_shape.json`):", "",
+              _summary_md(acceptance_summary(acc_ns)), "",
+              "Default parameters:", "", _summary_md(summ_def), "",
+              "## Rendering notes", "",
+              ("- Only the rendering camera's housing lights are on: MuJoCo's OpenGL renderer uses at most 8 "
+              "lights (headlight included), and with both housings (10 lights) the right camera lost three of "
+              "its five, rendering its target at half brightness."),
+              "- Shadows off: the model's shadow term is given `shadow_scale = 0` for these images.",
+              ("- Fabrication is drawn per image and per target (per-dot N(0, dot sigma) per axis, mask shift "
+              "N(0, mask sigma) per axis) and moved into the model's dot geoms; the truth is the nominal "
+              "(unfabricated) target centre."), "", matched_md]
+    (out / "report.md").write_text("\n".join(report) + "\n", encoding="utf-8")
+    files.append("report.md")
+    stages = {"render + CCD + pipeline": wall, "calibration (optax, incl. JIT compile)": t_cal,
+              "predictions, tables, figures": t_report,
+              "matched-episode hook": t_matched if matched else float("nan")}
+    (out / "performance.md").write_text(_performance_md(images, wall, _machine(), load_start, stages),
+                                        encoding="utf-8")
+    return {"out_dir": str(out), "files": files, "n_images": len(images), "images_per_s": len(images) / wall,
+            "params": res.params, "calibration": res, "acceptance": summ, "acceptance_default": summ_def,
+            "params_no_shape": res_ns.params, "acceptance_no_shape": acceptance_summary(acc_ns)}
+
+
+# ---------------------------------------------------------------------------
+# Command line
+# ---------------------------------------------------------------------------
+def add_validate_arguments(p) -> None:
+    """Arguments of ``asal-batch validate``."""
+    p.add_argument("--quick", action="store_true",
+                   help="small grid (12 mm lens, 4 ranges, few images): a minute or two on two cores")
+    p.add_argument("--out", metavar="DIR", default=os.path.join("results", "validation"),
+                   help="report folder (default results/validation)")
+    p.add_argument("--seed", type=int, default=0, help="seed of every draw (default 0)")
+    p.add_argument("--images-per-cell", metavar="N", type=int, default=None,
+                   help=f"perturbed poses per cell (default {GRIDS['full']['images']}, "
+                        f"{GRIDS['quick']['images']} with --quick)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run_validate(args) -> int:
+    """Run ``asal-batch validate``; prints the acceptance summary, returns 0."""
+    if args.images_per_cell is not None and args.images_per_cell < 1:
+        raise ValueError(f"--images-per-cell must be >= 1, got {args.images_per_cell}")
+    t0 = time.perf_counter()
+    res = run_validation(args.out, quick=args.quick, seed=args.seed, progress=not args.no_progress,
+                         images_per_cell=args.images_per_cell)
+    print(f"validation: {res['n_images']} images ({res['images_per_s']:.2f} images/s), "
+          f"{time.perf_counter() - t0:.0f} s; report in {res['out_dir']}")
+    for k, (p, n) in res["acceptance"].items():
+        ns, de = res["acceptance_no_shape"][k], res["acceptance_default"][k]
+        print(f"  held-out {k:9s}: {p}/{n} cells pass (no shape terms {ns[0]}/{ns[1]}, "
+              f"default params {de[0]}/{de[1]})")
+    print("  calibrated parameters: " + json.dumps({k: round(v, 6) for k, v in res["params"].to_dict().items()}))
+    return 0

@@ -1,0 +1,157 @@
+"""Calibration of the statistical camera model (asal_batch.sensing.calibrate) and
+the validation report (asal_batch.validate).
+
+* The likelihood's per-image moments agree with Monte-Carlo draws of the sensor
+  itself (noise.observe with fabrication shape terms): the calibration fits the
+  model the batch runs draw from.
+* On a synthetic grid drawn from the model with known parameters, the fit from
+  the default parameters recovers them (seed 0; tolerances stated per
+  parameter, each 1.5-4x the largest error seen over seeds 0-4: the range
+  exponents are the least identified, up to 0.4 off, because fabrication
+  noise dominates the range spread wherever dots are offset, and the
+  bleeding threshold trades against its image-scale exponent).
+* On a tiny rendered grid (3 poses x 3 ranges x 2 cameras, 640 x 480), the
+  calibration runs and lowers the likelihood, and the report writes every file.
+"""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from asal_batch import constants as C
+from asal_batch.sensing import calibrate as K
+from asal_batch.sensing import noise as N
+from asal_batch.sensing.camera import intrinsics
+
+SEED = 0
+#: "True" parameters of the synthetic grid: of the size the renders show.
+TRUE = N.NoiseModelParams(
+    pixel_sigma_px=0.05, pixel_sigma_range_px=0.08, pixel_sigma_range_exponent=1.0, fab_scale_gain=1.0,
+    fab_aniso_gain=0.5, fab_fit_limit_px=2.5, fab_fit_width=0.2, fab_noise_lateral_gain=0.2,
+    fab_noise_range_gain=0.25, fab_residual_range_gain=0.1, exposure_bleed=3.0, exposure_bleed_width=0.15,
+    exposure_bleed_size_exponent=0.2, exposure_min=0.25, exposure_min_width=0.15)
+#: Relative (rel) or absolute (abs) recovery tolerance per parameter.
+TOLERANCES = {
+    "pixel_sigma_px": ("rel", 0.20),
+    "pixel_sigma_range_px": ("rel", 0.30),
+    "pixel_sigma_exponent": ("abs", 0.60),
+    "pixel_sigma_range_exponent": ("abs", 0.60),
+    "fab_scale_gain": ("rel", 0.10),
+    "fab_aniso_gain": ("abs", 0.15),
+    "fab_noise_lateral_gain": ("rel", 0.20),
+    "fab_noise_range_gain": ("rel", 0.20),
+    "fab_residual_range_gain": ("abs", 0.10),
+    "fab_fit_limit_px": ("rel", 0.15),
+    "exposure_bleed": ("rel", 0.12),
+    "exposure_bleed_size_exponent": ("abs", 0.30),
+    "exposure_min": ("rel", 0.30),
+}
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    """1080 images: 4 ranges x 3 intensities x 3 dot sigmas x 30, drawn from TRUE."""
+    return K.synthetic_table(TRUE, [12.0, 9.0, 7.0, 5.75], [0.3, 1.0, 2.5], [0.0, 0.01, 0.03], 30, seed=SEED)
+
+
+def test_fabrication_terms_of_known_patterns():
+    c = N.DOT_UV - N.DOT_UV.mean(axis=0)
+    bias, shape = N.fabrication_terms(jnp.asarray(0.02 * c), jnp.asarray([1e-3, -2e-3]))
+    np.testing.assert_allclose(np.asarray(bias), [1e-3, -2e-3, 0.0], atol=1e-9)
+    np.testing.assert_allclose(np.asarray(shape), [0.02, 0.0, 0.0], atol=1e-6)
+    # Stretch along u only: s_u = 0.02, s_v = 0, so a = 0.01; no similarity explains it all.
+    _, shape = N.fabrication_terms(jnp.asarray(0.02 * c * np.array([1.0, 0.0])))
+    assert abs(float(shape[1]) - 0.01) < 1e-6 and 0.0 < float(shape[0]) < 0.02 and float(shape[2]) > 0.0
+    # A rigid shift has no shape; a batch of targets broadcasts.
+    _, shape = N.fabrication_terms(jnp.ones((3, 5, 2)) * 1e-3)
+    assert shape.shape == (3, 3) and float(jnp.abs(shape).max()) < 1e-6
+
+
+def test_moments_match_the_sensor():
+    """Mean and std of 4000 observe() draws vs the likelihood's moments, one image."""
+    params = TRUE.replace(fab_gain=1.0)
+    rng = np.random.default_rng(SEED)
+    offs = jnp.asarray(rng.normal(0, 0.02 * C.INCH, (5, 2)), jnp.float32)
+    fb, fs = N.fabrication_terms(offs)
+    n_c = jnp.asarray([0.05, -0.1, -1.0]) / jnp.linalg.norm(jnp.asarray([0.05, -0.1, -1.0]))
+    u_c = jnp.asarray([1.0, 0.0, 0.0]) - n_c[0] * n_c
+    u_c = u_c / jnp.linalg.norm(u_c)
+    tgt = N.TargetView(jnp.asarray([0.4, -0.3, 10.0]) * C.INCH, u_c, jnp.cross(n_c, u_c), n_c)
+    intr = intrinsics("12mm")
+    keys = jax.random.split(jax.random.PRNGKey(SEED), 4000)
+    obs = jax.jit(jax.vmap(N.observe, in_axes=(None, 0, None, None, None, None, None, None, None, None)))(
+        params, keys, jnp.zeros(3), jnp.eye(3), tgt, 1.0, intr, fb, 0.0, fs)
+    det = np.asarray(obs.detected)
+    err = np.asarray(obs.position - obs.true_position)[det]
+    batch = K.ImageBatch(p=tgt.centre[None], u=tgt.u[None], v=tgt.v[None], n=tgt.normal[None],
+                         intensity=jnp.ones(1), intr=jax.tree.map(lambda x: jnp.asarray([x], jnp.float32), intr),
+                         fab_bias=fb[None], fab_shape=fs[None], shadow_scale=jnp.zeros(1),
+                         detected=jnp.ones(1), err=jnp.zeros((1, 3)))
+    mo = K.image_moments(params, batch)
+    sd = np.asarray(mo.sigma[0])
+    # Sampling: 4000 draws give the mean to sd/63 and the std to ~1.1 %; 5 sigma / 5 %.
+    np.testing.assert_allclose(err.mean(axis=0), np.asarray(mo.mean[0]), atol=float(5 * sd.max() / 63))
+    np.testing.assert_allclose(err.std(axis=0), sd, rtol=0.05)
+    assert abs(det.mean() - float(mo.p_detect[0])) < 0.03
+
+
+def test_calibration_recovers_known_parameters(synthetic, tmp_path):
+    names, reasons = K.identifiable_parameters(synthetic)
+    assert set(TOLERANCES) <= set(names)
+    assert "shadow_gain" not in names and "kept" in reasons["shadow_gain"]
+    out = tmp_path / "fit.json"
+    res = K.calibrate(synthetic, out, start=N.NoiseModelParams(), names=names, steps=1500)
+    assert res.nll_end < res.nll_start
+    # The fit is at least as likely as the truth (within float32 rounding).
+    nll_true = float(K.negative_log_likelihood(TRUE, K.batch_from_table(synthetic)))
+    assert res.nll_end <= nll_true + 1e-3
+    for name, (kind, tol) in TOLERANCES.items():
+        want, got = getattr(TRUE, name), getattr(res.params, name)
+        err = abs(got - want) / want if kind == "rel" else abs(got - want)
+        assert err <= tol, f"{name}: fitted {got:.4g}, true {want:.4g} ({kind} error {err:.3g} > {tol})"
+    # Unfitted parameters keep the start values; the file is the loader's format.
+    assert res.params.angle_sigma_deg == N.NoiseModelParams().angle_sigma_deg
+    loaded = N.NoiseModelParams.load_json(out)
+    assert loaded.to_dict() == pytest.approx(res.params.to_dict())
+    assert set(json.loads(out.read_text())) == set(N.NoiseModelParams.field_names())
+
+
+def test_unidentified_parameters_are_kept(synthetic):
+    # 12 in at intensity 1: exposure 1, far from both the under-lit and the bleeding edge.
+    clean = synthetic[(synthetic["dot_sigma_in"] == 0.0) & (synthetic["intensity"] == 1.0)
+                      & (synthetic["range_in"] == 12.0)]
+    names, reasons = K.identifiable_parameters(clean)
+    assert "pixel_sigma_px" in names
+    for nm in ("fab_gain", "fab_aniso_gain", "fab_fit_limit_px", "exposure_bleed", "exposure_min"):
+        assert nm not in names, reasons[nm]
+
+
+def test_tiny_rendered_grid_calibrates_and_reports(tmp_path, plan):
+    from asal_batch.validate import run_validation
+
+    res = run_validation(tmp_path, grid="tiny", seed=SEED, progress=False, steps=300, plan=plan)
+    cal = res["calibration"]
+    assert cal.n_images == 12 and cal.n_detected >= 8
+    assert cal.nll_end < cal.nll_start
+    for name in ("images.csv", "cells.csv", "cells.md", "calibration.md", "noise_params.json",
+                 "noise_params_no_shape.json", "acceptance.csv", "performance.md", "report.md", "errors_hist_qq.png",
+                 "detection_vs_range.png", "spread_vs_range.png"):
+        path = tmp_path / name
+        assert path.is_file() and path.stat().st_size > 0, name
+        assert name in res["files"]
+    import pandas as pd
+
+    images = pd.read_csv(tmp_path / "images.csv")
+    assert len(images) == res["n_images"] == 18
+    assert set(K.REQUIRED_COLUMNS) <= set(images.columns)
+    assert set(images["split"]) == {"fit", "held_out"}
+    assert N.NoiseModelParams.load_json(tmp_path / "noise_params.json") == res["params"]
+    assert N.NoiseModelParams.load_json(tmp_path / "noise_params_no_shape.json") == res["params_no_shape"]
+    assert "images/s" in (tmp_path / "performance.md").read_text()
+    assert "Acceptance" in (tmp_path / "calibration.md").read_text()
+    assert "Matched episodes" in (tmp_path / "report.md").read_text()
