@@ -190,22 +190,61 @@ def render_radiance(model, data, headroom: float = 16.0, width: int = C.IMAGE_WI
     if not headroom >= 1.0:
         raise ValueError(f"headroom must be >= 1, got {headroom!r}")
     normal = render_cameras(model, data, width, height, cameras)
-    hl = model.vis.headlight
-    saved = [model.light_diffuse.copy(), model.light_specular.copy(), model.light_ambient.copy(),
-             np.array(hl.diffuse), np.array(hl.specular), np.array(hl.ambient)]
-    try:
-        model.light_diffuse[:] = saved[0] / headroom
-        model.light_specular[:] = saved[1] / headroom
-        model.light_ambient[:] = saved[2] / headroom
-        hl.diffuse, hl.specular, hl.ambient = saved[3] / headroom, saved[4] / headroom, saved[5] / headroom
+    with dimmed_lights(model, headroom):
         dim = render_cameras(model, data, width, height, cameras)
-    finally:
-        model.light_diffuse[:], model.light_specular[:], model.light_ambient[:] = saved[:3]
-        hl.diffuse, hl.specular, hl.ambient = saved[3], saved[4], saved[5]
-    out = {}
-    for cam in cameras:
-        lo = normal[cam].astype(np.float32) / 255.0
-        hi = dim[cam].astype(np.float32) * (headroom / 255.0)
-        # A channel at (or next to) 255 may be clamped: take the dimmed render there.
-        out[cam] = np.where(normal[cam] >= 254, hi, lo)
-    return out
+    return {cam: merge_bracket(normal[cam], dim[cam], headroom) for cam in cameras}
+
+
+class dimmed_lights:
+    """Context manager: every light and the headlight dimmed by ``headroom``, restored after.
+
+    The second take of a bracketed render (:func:`render_radiance`).
+    """
+
+    def __init__(self, model, headroom: float):
+        self.model, self.headroom = model, float(headroom)
+
+    def __enter__(self):
+        m, h = self.model, self.headroom
+        hl = m.vis.headlight
+        self.saved = [m.light_diffuse.copy(), m.light_specular.copy(), m.light_ambient.copy(),
+                      np.array(hl.diffuse), np.array(hl.specular), np.array(hl.ambient)]
+        m.light_diffuse[:] = self.saved[0] / h
+        m.light_specular[:] = self.saved[1] / h
+        m.light_ambient[:] = self.saved[2] / h
+        hl.diffuse, hl.specular, hl.ambient = self.saved[3] / h, self.saved[4] / h, self.saved[5] / h
+        return self
+
+    def __exit__(self, *exc):
+        m, hl = self.model, self.model.vis.headlight
+        m.light_diffuse[:], m.light_specular[:], m.light_ambient[:] = self.saved[:3]
+        hl.diffuse, hl.specular, hl.ambient = self.saved[3], self.saved[4], self.saved[5]
+        return False
+
+
+def merge_bracket(normal: np.ndarray, dim: np.ndarray | None, headroom: float) -> np.ndarray:
+    """Radiance from a normal 8-bit take and one dimmed by ``headroom`` (None: nothing clipped)."""
+    lo = normal.astype(np.float32) / 255.0
+    if dim is None:
+        return lo
+    # A channel at (or next to) 255 may be clamped: take the dimmed render there.
+    return np.where(normal >= 254, dim.astype(np.float32) * (headroom / 255.0), lo)
+
+
+def bracketed_radiance(shoot, model, headroom: float = 16.0) -> np.ndarray:
+    """Radiance of one camera from a render function, the dimmed take only if the first clips.
+
+    Args:
+        shoot: Callable returning the camera's (H, W, 3) uint8 render at the model's lights.
+        model: The model whose lights :class:`dimmed_lights` dims.
+        headroom: Largest representable radiance, in units of the 8-bit white.
+
+    Returns:
+        (H, W, 3) float32 radiance, 1.0 = 8-bit white.
+    """
+    normal = shoot()
+    if not (normal >= 254).any():
+        return merge_bracket(normal, None, headroom)
+    with dimmed_lights(model, headroom):
+        dim = shoot()
+    return merge_bracket(normal, dim, headroom)

@@ -353,26 +353,9 @@ class InstallShooter:
         every light dimmed by ``headroom``), but with a persistent renderer and
         the second take only when some pixel clipped.
         """
-        cam = f"cam_{side}"
-        normal = self._render(cam)
-        lo = normal.astype(np.float32) / 255.0
-        clipped = normal >= 254
-        if not clipped.any():
-            return lo
-        m = self.model
-        hl = m.vis.headlight
-        saved = [m.light_diffuse.copy(), m.light_specular.copy(), m.light_ambient.copy(),
-                 np.array(hl.diffuse), np.array(hl.specular), np.array(hl.ambient)]
-        try:
-            m.light_diffuse[:] = saved[0] / headroom
-            m.light_specular[:] = saved[1] / headroom
-            m.light_ambient[:] = saved[2] / headroom
-            hl.diffuse, hl.specular, hl.ambient = saved[3] / headroom, saved[4] / headroom, saved[5] / headroom
-            dim = self._render(cam)
-        finally:
-            m.light_diffuse[:], m.light_specular[:], m.light_ambient[:] = saved[:3]
-            hl.diffuse, hl.specular, hl.ambient = saved[3], saved[4], saved[5]
-        return np.where(clipped, dim.astype(np.float32) * (headroom / 255.0), lo)
+        from asal_batch.render import bracketed_radiance
+
+        return bracketed_radiance(lambda: self._render(f"cam_{side}"), self.model, headroom)
 
     def close(self) -> None:
         """Free the renderer (its GL context)."""

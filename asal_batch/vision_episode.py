@@ -56,7 +56,7 @@ import pandas as pd  # noqa: E402
 
 from asal_batch import constants as C  # noqa: E402
 from asal_batch.guidance import procedure as P  # noqa: E402
-from asal_batch.render import housing_lights  # noqa: E402
+from asal_batch.render import bracketed_radiance, housing_lights  # noqa: E402
 from asal_batch.sensing import noise as noise_model  # noqa: E402
 
 IN = C.INCH
@@ -233,29 +233,12 @@ def _render(vs: VisionScene, width: int, height: int, headroom: float = 16.0) ->
     opt.sitegroup[:] = 0
     m = vs.model
 
-    def shoot(cam):
+    def shoot(cam, side):
         with housing_lights(m, f"vis_{side}"):
             r.update_scene(vs.data, camera=cam, scene_option=opt)
             return r.render().copy()
 
-    out = []
-    for side, cam in zip("lr", vs.cam_ids):
-        img = shoot(cam)
-        lo = img.astype(np.float32) / 255.0
-        if (img >= 254).any():
-            saved = (m.light_diffuse.copy(), m.light_specular.copy(), m.light_ambient.copy())
-            hl = m.vis.headlight
-            hsaved = (np.array(hl.diffuse), np.array(hl.specular), np.array(hl.ambient))
-            try:
-                m.light_diffuse[:], m.light_specular[:], m.light_ambient[:] = (x / headroom for x in saved)
-                hl.diffuse, hl.specular, hl.ambient = (x / headroom for x in hsaved)
-                dim = shoot(cam)
-            finally:
-                m.light_diffuse[:], m.light_specular[:], m.light_ambient[:] = saved
-                hl.diffuse, hl.specular, hl.ambient = hsaved
-            lo = np.where(img >= 254, dim.astype(np.float32) * (headroom / 255.0), lo)
-        out.append(lo)
-    return out
+    return [bracketed_radiance(lambda c=cam, s=side: shoot(c, s), m, headroom) for side, cam in zip("lr", vs.cam_ids)]
 
 
 def _dots(view) -> np.ndarray:

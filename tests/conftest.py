@@ -27,3 +27,24 @@ def plan():
     from asal_batch.truss.script import load_plan
 
     return load_plan()
+
+
+@pytest.fixture(scope="session")
+def truss_runs(plan):
+    """``go(**config_changes)``: every install of the truss twice (204 episodes, seed 0,
+    one batch shape so one compile), cached per configuration for the whole session
+    (the paper-claim and tolerance-sensitivity tests share the baseline run)."""
+    from asal_batch.episode import EpisodeConfig
+    from asal_batch.runner import Runner, run_episodes
+
+    runner = Runner(plan)
+    cache = {}
+
+    def go(**changes):
+        key = tuple(sorted(changes.items()))
+        if key not in cache:
+            cache[key] = run_episodes(plan, EpisodeConfig(**changes), range(1, 103), 2, seed=0,
+                                      batch_size=204, runner=runner)
+        return cache[key]
+
+    return go

@@ -10,27 +10,11 @@ from __future__ import annotations
 
 import pytest
 
-from asal_batch.episode import EpisodeConfig
-
-EPISODES_PER_INSTALL = 2
-SEED = 0
-
 
 @pytest.fixture(scope="module")
-def run(plan):
-    from asal_batch.runner import Runner, run_episodes
-
-    runner = Runner(plan)
-    cache = {}
-
-    def go(**changes):
-        key = tuple(sorted(changes.items()))
-        if key not in cache:
-            cache[key] = run_episodes(plan, EpisodeConfig(**changes), range(1, 103), EPISODES_PER_INSTALL,
-                                      seed=SEED, batch_size=204, runner=runner)
-        return cache[key]
-
-    return go
+def run(truss_runs):
+    """The session-wide cached runs (tests/conftest.py: 204 episodes, seed 0)."""
+    return truss_runs
 
 
 def test_baseline_captures_and_estimates_as_the_paper_reports(run):

@@ -14,10 +14,7 @@ import numpy as np
 import pytest
 
 from asal_batch import constants as C
-from asal_batch.episode import EpisodeConfig
 
-SEED = 0
-EPISODES_PER_INSTALL = 2
 #: One episode of 204.
 MONOTONE_TOL = 1.0 / 204
 #: Margins per axis, from the paper's value down toward the pose error [in].
@@ -30,20 +27,9 @@ DEFAULTS = {"x": C.CAPTURE_MARGIN_X_IN, "y": C.CAPTURE_MARGIN_Y_IN, "z": C.CAPTU
 
 
 @pytest.fixture(scope="module")
-def run(plan):
-    from asal_batch.runner import Runner, run_episodes
-
-    runner = Runner(plan)
-    cache = {}
-
-    def go(**changes):
-        key = tuple(sorted(changes.items()))
-        if key not in cache:
-            cache[key] = run_episodes(plan, EpisodeConfig(**changes), range(1, 103), EPISODES_PER_INSTALL,
-                                      seed=SEED, batch_size=204, runner=runner)
-        return cache[key]
-
-    return go
+def run(truss_runs):
+    """The session-wide cached runs (tests/conftest.py: 204 episodes, seed 0)."""
+    return truss_runs
 
 
 @pytest.mark.parametrize("axis", "xyz")
