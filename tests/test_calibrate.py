@@ -9,7 +9,12 @@ the validation report (asal_batch.validate).
   parameter, each 1.5-4x the largest error seen over seeds 0-4: the range
   exponents are the least identified, up to 0.4 off, because fabrication
   noise dominates the range spread wherever dots are offset, and the
-  bleeding threshold trades against its image-scale exponent).
+  bleeding threshold trades against its image-scale exponent; the quadratic
+  residual range gain shares its data with the linear one and is recovered
+  to within about 3 of 5).
+* The quadratic residual range term (``fab_residual_range_quad_gain``) only
+  rescales the estimate along its ray: detection and the other draws are
+  unchanged.
 * On a tiny rendered grid (3 poses x 3 ranges x 2 cameras, 640 x 480), the
   calibration runs and lowers the likelihood, and the report writes every file.
 """
@@ -34,7 +39,8 @@ TRUE = N.NoiseModelParams(
     pixel_sigma_px=0.05, pixel_sigma_range_px=0.08, pixel_sigma_range_exponent=1.0, fab_scale_gain=1.0,
     fab_aniso_gain=0.5, fab_fit_limit_px=2.5, fab_fit_width=0.2, fab_noise_lateral_gain=0.2,
     fab_noise_range_gain=0.25, fab_residual_range_gain=0.1, exposure_bleed=3.0, exposure_bleed_width=0.15,
-    exposure_bleed_size_exponent=0.2, exposure_min=0.25, exposure_min_width=0.15)
+    exposure_bleed_size_exponent=0.2, exposure_min=0.25, exposure_min_width=0.15,
+    fab_residual_range_quad_gain=5.0)
 #: Relative (rel) or absolute (abs) recovery tolerance per parameter.
 TOLERANCES = {
     "pixel_sigma_px": ("rel", 0.20),
@@ -46,6 +52,7 @@ TOLERANCES = {
     "fab_noise_lateral_gain": ("rel", 0.20),
     "fab_noise_range_gain": ("rel", 0.20),
     "fab_residual_range_gain": ("abs", 0.10),
+    "fab_residual_range_quad_gain": ("abs", 4.0),
     "fab_fit_limit_px": ("rel", 0.15),
     "exposure_bleed": ("rel", 0.12),
     "exposure_bleed_size_exponent": ("abs", 0.30),
@@ -98,6 +105,31 @@ def test_moments_match_the_sensor():
     np.testing.assert_allclose(err.mean(axis=0), np.asarray(mo.mean[0]), atol=float(5 * sd.max() / 63))
     np.testing.assert_allclose(err.std(axis=0), sd, rtol=0.05)
     assert abs(det.mean() - float(mo.p_detect[0])) < 0.03
+
+
+def test_quadratic_residual_range_term_scales_the_estimate_only():
+    """The quadratic term multiplies the estimate by one factor < 1; nothing else moves."""
+    rng = np.random.default_rng(SEED)
+    fb, fs = N.fabrication_terms(jnp.asarray(rng.normal(0, 0.03 * C.INCH, (5, 2)), jnp.float32))
+    n_c = jnp.asarray([0.0, 0.0, -1.0])
+    tgt = N.TargetView(jnp.asarray([0.2, -0.1, 10.0]) * C.INCH, jnp.asarray([1.0, 0.0, 0.0]),
+                       jnp.asarray([0.0, 1.0, 0.0]) * -1.0, n_c)
+    intr = intrinsics("12mm")
+    key = jax.random.PRNGKey(SEED)
+    base = TRUE.replace(fab_residual_range_quad_gain=0.0)
+    o0 = N.observe(base, key, jnp.zeros(3), jnp.eye(3), tgt, 1.0, intr, fb, 0.0, fs)
+    o1 = N.observe(base.replace(fab_residual_range_quad_gain=5.0), key, jnp.zeros(3), jnp.eye(3), tgt, 1.0,
+                   intr, fb, 0.0, fs)
+    assert bool(o0.detected) == bool(o1.detected)
+    ratio = np.asarray(o1.position) / np.asarray(o0.position)
+    g0 = (base.fab_scale_gain * float(fs[0]) + base.fab_aniso_gain * float(fs[1])
+          + base.fab_residual_range_gain * float(fs[2]) / N.TARGET_EXTENT)
+    want = 1.0 - 5.0 * (float(fs[2]) / N.TARGET_EXTENT) ** 2 / (1.0 - g0)
+    np.testing.assert_allclose(ratio, want, rtol=1e-5)
+    assert want < 1.0
+    np.testing.assert_array_equal(np.asarray(o1.angles), np.asarray(o0.angles))
+    # Its default (0) is the model without it.
+    assert N.NoiseModelParams().fab_residual_range_quad_gain == 0.0
 
 
 def test_calibration_recovers_known_parameters(synthetic, tmp_path):

@@ -27,7 +27,8 @@ exactly those of :func:`~asal_batch.sensing.noise.observe`:
 
 * mean:  ``m_i = p_i + fab_gain * (b_iu u_i + b_iv v_i) + shadow_i``,
   ``g_i = fab_scale_gain * s_i + fab_aniso_gain * a_i +
-  fab_residual_range_gain * rho_i / extent``, and the error mean
+  fab_residual_range_gain * rho_i / extent + fab_residual_range_quad_gain *
+  (rho_i / extent)^2``, and the error mean
   ``mu_i = (1 - g_i) m_i - p_i``;
 * spreads: ``sigma_lat = pixel_sigma_px * z / f * (z / r_ref)^alpha``,
   ``r = pixel_sigma_range_px * z / (f * extent) * (z / r_ref)^beta`` (relative,
@@ -113,6 +114,7 @@ TRANSFORMS = {
     "fab_noise_lateral_gain": "log",
     "fab_noise_range_gain": "log",
     "fab_residual_range_gain": "log",
+    "fab_residual_range_quad_gain": "log",
     "exposure_min": "log",
     "exposure_min_width": "width",
     "exposure_bleed": "log",
@@ -130,6 +132,7 @@ FIT_START = {
     "fab_noise_lateral_gain": 0.1,
     "fab_noise_range_gain": 0.1,
     "fab_residual_range_gain": 0.05,
+    "fab_residual_range_quad_gain": 1.0,
     "outlier_prob": 0.01,
     "shadow_gain": 0.005 * C.INCH,
 }
@@ -301,7 +304,8 @@ def _one_image(params: N.NoiseModelParams, p, u, v, n, intensity, intr, fab_bias
            * depth_rel ** params.pixel_sigma_range_exponent)
     if use_shape:
         g = (params.fab_scale_gain * fab_shape[0] + params.fab_aniso_gain * fab_shape[1]
-             + params.fab_residual_range_gain * fab_shape[2] / extent)
+             + params.fab_residual_range_gain * fab_shape[2] / extent
+             + params.fab_residual_range_quad_gain * (fab_shape[2] / extent) ** 2)
         lat_f = params.fab_noise_lateral_gain * fab_shape[2]
         rel_f = params.fab_noise_range_gain * fab_shape[2] / extent
         p_fit = N.fit_probability(params, fab_shape[2], depth, intr.f_px)
@@ -437,7 +441,7 @@ def identifiable_parameters(df, min_events: int = 3, min_width_events: int = 10)
     decide("fab_gain", n_fab >= 10, f"{n_fab} detected images with fabrication errors",
            f"only {n_fab} detected images with fabrication errors")
     for nm in ("fab_scale_gain", "fab_aniso_gain", "fab_noise_lateral_gain", "fab_noise_range_gain",
-               "fab_residual_range_gain"):
+               "fab_residual_range_gain", "fab_residual_range_quad_gain"):
         decide(nm, n_dot >= 10, f"{n_dot} detected images with dot offsets",
                f"only {n_dot} detected images with dot offsets")
     rejected = has_dots & ~det & ((status == "too_few_dots") | wrong)
@@ -586,7 +590,8 @@ def fit(batch: ImageBatch, start: N.NoiseModelParams | None = None, names: Seque
 
 #: Parameters that act only through the fabrication shape terms (``fab_shape``).
 SHAPE_PARAMETERS = ("fab_scale_gain", "fab_aniso_gain", "fab_fit_limit_px", "fab_fit_width",
-                    "fab_noise_lateral_gain", "fab_noise_range_gain", "fab_residual_range_gain")
+                    "fab_noise_lateral_gain", "fab_noise_range_gain", "fab_residual_range_gain",
+                    "fab_residual_range_quad_gain")
 
 
 def calibrate(table, out_json: str | os.PathLike | None = None, start: N.NoiseModelParams | None = None,

@@ -209,6 +209,14 @@ class NoiseModelParams:
             fitted closer (the estimate is scaled by an extra
             ``1 - gain * rho / extent``). choice: 0.0 (renders: about 0.1).
             Used only when ``fab_shape`` is given.
+        fab_residual_range_quad_gain: Range bias per unit ``(rho / extent)^2``
+            (the estimate is scaled by an extra ``1 - gain * (rho /
+            extent)^2``): the pipeline's range bias grows faster than
+            linearly with the unexplained residual (found on renders: at
+            dot sigma 0.03 in the range bias is 0.05-0.15 in more negative
+            than the linear term alone gives; calibrated there: about 6.5,
+            with the linear gain then near 0). choice: 0.0, off. Used only
+            when ``fab_shape`` is given.
         exposure_bleed_size_exponent: Dependence of the bleeding threshold
             on the pattern's image size: ``exposure_bleed`` is multiplied by
             ``(s / s_ref)^k`` with ``s = f / r`` [px/m] and ``s_ref`` the
@@ -243,6 +251,7 @@ class NoiseModelParams:
     fab_noise_range_gain: float = 0.0
     fab_residual_range_gain: float = 0.0
     exposure_bleed_size_exponent: float = 0.0
+    fab_residual_range_quad_gain: float = 0.0
 
     # -- immutable update and (de)serialisation -------------------------------
     def replace(self, **changes: Any) -> "NoiseModelParams":
@@ -681,7 +690,8 @@ def observe(
         fab_shape: Fabrication shape terms ``(s, a, rho)`` of this target
             (3,) (:func:`fabrication_terms`): add noise growing with ``rho``
             (``fab_noise_*_gain``), scale the estimate by ``1 - fab_scale_gain
-            * s - fab_aniso_gain * a - fab_residual_range_gain * rho / extent``
+            * s - fab_aniso_gain * a - fab_residual_range_gain * rho / extent
+            - fab_residual_range_quad_gain * (rho / extent)^2``
             and reject the
             pattern with probability ``1 - fit_probability(rho)``. None (the
             default) leaves all of it out: the model as it was before them.
@@ -768,6 +778,7 @@ def observe(
         position = position * (
             1.0 - params.fab_scale_gain * shape[0] - params.fab_aniso_gain * shape[1]
             - params.fab_residual_range_gain * shape[2] / extent
+            - params.fab_residual_range_quad_gain * (shape[2] / extent) ** 2
         )
         position_sigma = jnp.sqrt(position_sigma**2 + jnp.stack([lat_f, lat_f, rel_f * depth]) ** 2)
         p_fit = fit_probability(params, shape[2], depth, intr.f_px)
