@@ -26,6 +26,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
+from asal_batch import constants as K
 from asal_batch.study.config import load_study
 from asal_batch.study.store import load_results
 from asal_batch.study.summary import INTERVENTIONS, SCENARIO_ORDER, wilson_interval
@@ -33,7 +34,7 @@ from asal_batch.study.summary import INTERVENTIONS, SCENARIO_ORDER, wilson_inter
 #: Axes of the capture zone, as in the outcome table's ``capture_err_<axis>_<side>_in``.
 AXES = ("x", "y", "z")
 #: Capture margin of each axis in the paper (§3), [in]; the EpisodeConfig defaults.
-PAPER_MARGIN_IN = {"x": 0.55, "y": 0.25, "z": 0.8}
+PAPER_MARGIN_IN = {"x": K.CAPTURE_MARGIN_X_IN, "y": K.CAPTURE_MARGIN_Y_IN, "z": K.CAPTURE_MARGIN_Z_IN}
 #: One colour per axis, the same in every figure.
 AXIS_COLOURS = {"x": "tab:blue", "y": "tab:orange", "z": "tab:green"}
 
@@ -205,3 +206,24 @@ def require_factors(points: list[dict], needed: set[str], script: str) -> None:
 def axis_values(table: pd.DataFrame, column: str) -> np.ndarray:
     """The values of a numeric factor column as floats (for an x axis)."""
     return table[column].to_numpy(float)
+
+
+def margin_consumed_axis(ax, x, table: pd.DataFrame, xlabel: str) -> None:
+    """Plot the 95th-percentile |capture error| of each axis as a share of its paper margin.
+
+    Args:
+        ax: Matplotlib axes.
+        x: Factor values of the rows of ``table``.
+        table: :func:`point_table` rows (``capture_err_<axis>_p95_in`` columns).
+        xlabel: Label of the factor axis.
+    """
+    for axis in AXES:
+        ax.plot(x, 100 * table[f"capture_err_{axis}_p95_in"] / PAPER_MARGIN_IN[axis], "-o",
+                color=AXIS_COLOURS[axis], label=f"{axis.upper()} (margin +/-{PAPER_MARGIN_IN[axis]} in)")
+    ax.axhline(100, color="k", lw=1, ls=":")
+    ax.set_ylim(0, 110)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("95th pct |capture error| / paper margin [%]")
+    ax.set_title("Capture margin consumed")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)

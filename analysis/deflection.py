@@ -56,17 +56,7 @@ def main(argv=None) -> int:
     ax_t.set_title("Robot time per scenario")
     ax_t.grid(True, alpha=0.3)
     ax_t.legend(fontsize=8)
-    for axis in C.AXES:
-        ratio = table[f"capture_err_{axis}_p95_in"] / C.PAPER_MARGIN_IN[axis]
-        ax_e.plot(C.axis_values(table, G), 100 * ratio, "-o", color=C.AXIS_COLOURS[axis],
-                  label=f"{axis.upper()} (margin +/-{C.PAPER_MARGIN_IN[axis]} in)")
-    ax_e.axhline(100, color="k", lw=1, ls=":")
-    ax_e.set_ylim(0, 110)
-    ax_e.set_xlabel("gravity scale [g]")
-    ax_e.set_ylabel("95th pct |capture error| / paper margin [%]")
-    ax_e.set_title("Capture margin consumed")
-    ax_e.grid(True, alpha=0.3)
-    ax_e.legend(fontsize=8)
+    C.margin_consumed_axis(ax_e, C.axis_values(table, G), table, "gravity scale [g]")
     fig.suptitle(C.caption(study, len(df)), fontsize=8)
     C.save(fig, args.out, "deflection_time_capture")
     return 0

@@ -68,16 +68,7 @@ def main(argv=None) -> int:
     ax_n.plot(x, table.approach_steps, "--s", color="tab:red")
     ax_n.set_ylabel("approach steps per episode", color="tab:red")
     ax_t.set_title("Robot time and approach steps")
-    for axis in C.AXES:
-        ax_e.plot(x, 100 * table[f"capture_err_{axis}_p95_in"] / C.PAPER_MARGIN_IN[axis], "-o",
-                  color=C.AXIS_COLOURS[axis], label=f"{axis.upper()} (margin +/-{C.PAPER_MARGIN_IN[axis]} in)")
-    ax_e.axhline(100, color="k", lw=1, ls=":")
-    ax_e.set_ylim(0, 110)
-    ax_e.set_xlabel("VAP range [in]")
-    ax_e.set_ylabel("95th pct |capture error| / paper margin [%]")
-    ax_e.set_title("Capture margin consumed")
-    ax_e.grid(True, alpha=0.3)
-    ax_e.legend(fontsize=8)
+    C.margin_consumed_axis(ax_e, x, table, "VAP range [in]")
     fig.suptitle(C.caption(study, len(df)), fontsize=8)
     C.save(fig, args.out, "vap_time_capture")
     return 0

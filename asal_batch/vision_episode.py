@@ -84,8 +84,7 @@ def _fns():
         vib = jax.vmap(lambda k: knobs.vibration_sigma * jax.random.normal(jax.random.fold_in(k, 3), (3,)))(keys)
         cams = jax.vmap(lambda s: P.camera_true(params, tp.p_true, tp.r_true, s))(jnp.arange(2))
         own = row.target[:, 0] + params.target_offset + vib
-        opp = row.opposite[:, 0] + params.target_offset + vib
-        return tp, cams, own, opp
+        return tp, cams, own
 
     def decide(table, knobs, nparams, params, st, tp, sels, owns):
         row = jax.tree.map(lambda x: x[params.install], table)
@@ -262,7 +261,7 @@ class ImageRecord:
         self.attempt = 0
 
 
-def _sense(vs: VisionScene, cfg, row, st, tp, cams, own_true, opp_true, fab_bias, rng, width, height,
+def _sense(vs: VisionScene, cfg, row, st, tp, cams, own_true, rng, width, height,
            records=None):
     """Render both cameras, run the pipeline, and pack the result as the controller's input."""
     import mujoco
@@ -282,7 +281,7 @@ def _sense(vs: VisionScene, cfg, row, st, tp, cams, own_true, opp_true, fab_bias
             m.light_diffuse[lid] = vs.light_base[0][lid] * intensity
             m.light_specular[lid] = vs.light_base[1][lid] * intensity
     cam_pos, cam_rot = (np.asarray(x, float) for x in cams)
-    own_true, opp_true = np.asarray(own_true, float), np.asarray(opp_true, float)
+    own_true = np.asarray(own_true, float)
     for s in range(2):
         # Structural offsets of the target applied to the camera, oppositely.
         delta = own_true[s] - vs.scene_centre[s] if vs.own_dots[s] is not None else np.zeros(3)
@@ -381,9 +380,9 @@ def vision_approach(runner, cfg, params_one, seed_words, shadows=False, width=C.
     for t in range(P.APPROACH_TICKS):
         if not bool(P.approach_active(st)):
             break
-        tp, cams, own, opp = fns["pose"](table, knobs, params_one, st, keys[t])
+        tp, cams, own = fns["pose"](table, knobs, params_one, st, keys[t])
         rng = np.random.default_rng([*map(int, seed_words), t])
-        sels, owns = _sense(vs, cfg, row, st, tp, cams, own, opp, params_one.fab_bias, rng, width, height,
+        sels, owns = _sense(vs, cfg, row, st, tp, cams, own, rng, width, height,
                             records)
         if decide_with == "noise":
             sels, owns = fns["noise"](table, knobs, runner.noise_params, params_one, tp)
@@ -549,14 +548,6 @@ def matched_installs(plan, per_scenario: int) -> list[int]:
     return sorted(out)
 
 
-def _md_table(df: pd.DataFrame) -> str:
-    """A Markdown table of a small frame (no optional dependency)."""
-    cols = [str(c) for c in df.columns]
-    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    lines += ["| " + " | ".join(str(v) for v in r) + " |" for r in df.itertuples(index=False)]
-    return "\n".join(lines)
-
-
 def _agreement_rows(both: pd.DataFrame) -> pd.DataFrame:
     from asal_batch.study.summary import wilson_interval
 
@@ -606,6 +597,7 @@ def matched_comparison(out_dir, quick: bool = False, seed: int = 0, cfg=None, pl
 
     from asal_batch.episode import EpisodeConfig
     from asal_batch.runner import VISION_GRASP_BATCH, Runner, run_episodes
+    from asal_batch.study.report import markdown_table
     from asal_batch.study.summary import wilson_interval
     from asal_batch.truss.script import load_plan
 
@@ -651,9 +643,9 @@ def matched_comparison(out_dir, quick: bool = False, seed: int = 0, cfg=None, pl
                      f"| {r.vision_success:.3f} ({int(r.vision_n)}) | [{r.vision_lo:.3f}, {r.vision_hi:.3f}] "
                      f"| {'yes' if r.get('agree', False) else 'NO'} |")
     lines += ["", "Agree: each sensor's success rate lies inside the other's 95 % Wilson interval.", "",
-              "Failure causes (episodes):", "", _md_table(causes.reset_index()), "",
+              "Failure causes (episodes):", "", markdown_table(causes.reset_index()), "",
               "Operator interventions and robot time per installation (mean):", "",
-              _md_table(both.groupby("sensor")[["interventions_confirm", "interventions_manual_id",
+              markdown_table(both.groupby("sensor")[["interventions_confirm", "interventions_manual_id",
                                                 "interventions_assist", "interventions_abort", "images",
                                                 "robot_time_s"]].mean().round(3).reset_index()), "",
               f"Same outcome in {100 * same:.1f} % of the {n} installation pairs. Capture error, vision minus noise, "
