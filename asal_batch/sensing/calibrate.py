@@ -121,6 +121,9 @@ TRANSFORMS = {
     "exposure_bleed_width": "width",
     "exposure_bleed_size_exponent": "real",
     "beam_exponent": "log",
+    "dot_sigma_px": "log",
+    "dot_sigma_exposure_exponent": "real",
+    "dot_sigma_scale_exponent": "real",
 }
 #: Start values for parameters whose default switches their term off (a gain
 #: of 0 has no log, a limit of 1e6 px has no gradient). choice: round values
@@ -158,6 +161,12 @@ class ImageBatch(NamedTuple):
         intr: Intrinsics per image (fields (n,)).
         fab_bias: ``fabrication_terms`` bias (n, 3) [m] (target frame).
         fab_shape: ``fabrication_terms`` shape terms (n, 3).
+        dot_position: The planar pose's position from the exact images of
+            the fabricated dots (:func:`~asal_batch.sensing.noise.planar_pose`)
+            (n, 3) [m] (camera frame), for the dot-level model.
+        dot_gain: Its per-axis sensitivity to centroid noise
+            (:func:`~asal_batch.sensing.noise.dot_pose_sensitivity`) (n, 3).
+        dot_rms: Its RMS reprojection error, normalised units (n,).
         shadow_scale: Shadow multiplier (n,).
         detected: 1.0 where the pipeline reported the own target (n,).
         err: Pipeline error ``est - p`` (n, 3) [m], 0 where not detected.
@@ -171,6 +180,9 @@ class ImageBatch(NamedTuple):
     intr: CameraIntrinsics
     fab_bias: jnp.ndarray
     fab_shape: jnp.ndarray
+    dot_position: jnp.ndarray
+    dot_gain: jnp.ndarray
+    dot_rms: jnp.ndarray
     shadow_scale: jnp.ndarray
     detected: jnp.ndarray
     err: jnp.ndarray
@@ -258,6 +270,9 @@ def batch_from_table(df) -> ImageBatch:
     dots = cols([f"dot{j}_d{a}_m" for j in range(N_DOTS) for a in "uv"]).reshape(n_img, N_DOTS, 2)
     mask = cols(["mask_du_m", "mask_dv_m"])
     fab_bias, fab_shape = N.fabrication_terms(dots, mask)
+    # The dot-level model's geometry does not depend on the parameters: solved
+    # once here, not at every step of the fit.
+    dot_position, dot_gain, dot_rms = _dot_geometry(p, u, v, dots, mask)
     f_px = np.array([C.focal_px(str(lens)) for lens in df["lens"]], dtype=np.float32)
     w, h = float(C.IMAGE_WIDTH_PX), float(C.IMAGE_HEIGHT_PX)
     ones = np.ones(n_img, np.float32)
@@ -271,15 +286,28 @@ def batch_from_table(df) -> ImageBatch:
               else np.full(n_img, OPTIONAL_COLUMNS["shadow_scale"]))
     return ImageBatch(
         p=p, u=u, v=v, n=nn, intensity=cols(["intensity"])[:, 0], intr=intr,
-        fab_bias=fab_bias, fab_shape=fab_shape, shadow_scale=jnp.asarray(shadow, jnp.float32),
+        fab_bias=fab_bias, fab_shape=fab_shape, dot_position=dot_position, dot_gain=dot_gain,
+        dot_rms=dot_rms, shadow_scale=jnp.asarray(shadow, jnp.float32),
         detected=jnp.asarray(detected, jnp.float32), err=jnp.asarray(err, jnp.float32))
+
+
+@jax.jit
+def _dot_geometry(p, u, v, dots, mask):
+    """Planar-pose position, noise sensitivity and residual of each image's exact dot images."""
+
+    def one(p, u, v, d, m):
+        img = N.dot_image_points(p, u, v, d, m)
+        pos, rms = N.planar_pose(img)
+        return pos, N.dot_pose_sensitivity(img), rms
+
+    return jax.vmap(one)(p, u, v, dots, mask)
 
 
 # ---------------------------------------------------------------------------
 # The model's moments per image
 # ---------------------------------------------------------------------------
-def _one_image(params: N.NoiseModelParams, p, u, v, n, intensity, intr, fab_bias, fab_shape, shadow_scale,
-               use_shape: bool):
+def _one_image(params: N.NoiseModelParams, p, u, v, n, intensity, intr, fab_bias, fab_shape, dot_position,
+               dot_gain, dot_rms, shadow_scale, use_shape: bool):
     """Moments of one image (camera frame); mirrors ``noise.observe`` term by term."""
     dtype = p.dtype
     tiny = N._tiny(p)
@@ -317,8 +345,18 @@ def _one_image(params: N.NoiseModelParams, p, u, v, n, intensity, intr, fab_bias
     lateral_var = jnp.stack([sigma_lat**2 + lat_f**2, sigma_lat**2 + lat_f**2, jnp.zeros((), dtype)])
     var = (1.0 - g) ** 2 * (lateral_var + mean_c**2 * (rel**2 + rel_f**2))
     mean_err = (1.0 - g) * mean_c - p
+    sigma = jnp.sqrt(jnp.maximum(var, tiny))
+    # Dot-level model (params.dot_model = 1): the planar pose of the fabricated
+    # dots, centroid noise through the estimator's sensitivity, rejection on
+    # the reprojection error.
+    use_dots = params.dot_model > 0.5
+    sig_d = N.dot_sigma(params, log_e, N.log_image_scale(p, intr.f_px)) / intr.f_px * dot_gain
+    p_fit_d = N.fit_probability_px(params, dot_rms * intr.f_px)
+    mean_err = jnp.where(use_dots, dot_position + shadow_c - p, mean_err)
+    sigma = jnp.where(use_dots, jnp.maximum(sig_d, tiny), sigma)
+    p_fit = jnp.where(use_dots, p_fit_d, p_fit)
     p_det = in_view.astype(dtype) * p_lit * (1.0 - p_bleed) * p_fit
-    return mean_err, jnp.sqrt(jnp.maximum(var, tiny)), p_det, in_view, p_lit, p_bleed, p_fit
+    return mean_err, sigma, p_det, in_view, p_lit, p_bleed, p_fit
 
 
 @functools.partial(jax.jit, static_argnames=("use_shape",))
@@ -336,9 +374,9 @@ def image_moments(params: N.NoiseModelParams, batch: ImageBatch, use_shape: bool
         The :class:`Moments`.
     """
     one = functools.partial(_one_image, use_shape=use_shape)
-    out = jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, 0))(
+    out = jax.vmap(one, in_axes=(None,) + (0,) * 12)(
         params, batch.p, batch.u, batch.v, batch.n, batch.intensity, batch.intr, batch.fab_bias,
-        batch.fab_shape, batch.shadow_scale)
+        batch.fab_shape, batch.dot_position, batch.dot_gain, batch.dot_rms, batch.shadow_scale)
     return Moments(*out)
 
 
@@ -477,6 +515,14 @@ def identifiable_parameters(df, min_events: int = 3, min_width_events: int = 10)
            f"{n_dark} under-lit (no_target) images (< {min_events}) and {n_dim} dim detections")
     decide("exposure_min_width", n_dark >= min_width_events and n_det >= min_width_events,
            f"{n_dark} under-lit images", f"{n_dark} under-lit images (< {min_width_events})")
+    n_ok = int(det.sum())
+    decide("dot_sigma_px", n_ok >= 10, f"{n_ok} poses of the own target", f"only {n_ok} poses")
+    e_span = float(np.exp(log_e[det].max() - log_e[det].min())) if n_ok else 1.0
+    decide("dot_sigma_exposure_exponent", n_ok >= 10 and e_span >= 1.3,
+           f"detected exposures span a ratio of {e_span:.2f}", f"exposure ratio {e_span:.2f} < 1.3")
+    s_span = float(np.exp(scale[det].max() - scale[det].min())) if n_ok else 1.0
+    decide("dot_sigma_scale_exponent", n_ok >= 10 and s_span >= 1.3,
+           f"detected image scales span a ratio of {s_span:.2f}", f"image-scale ratio {s_span:.2f} < 1.3")
     reasons["shadow_gain"] = "kept: renders carry no shadow of a mask thickness"
     reasons["beam_exponent"] = "kept: pose perturbations too small to identify the off-axis falloff"
     reasons["outlier_prob"] = "kept: not asked for (no heavy tail fitted)"
@@ -588,6 +634,17 @@ def fit(batch: ImageBatch, start: N.NoiseModelParams | None = None, names: Seque
     return CalibrationResult(params, start, names, nll0, nll1, np.asarray(hist), n_img, n_det)
 
 
+#: Parameters of the dot-level model only (``dot_model`` = 1).
+DOT_PARAMETERS = ("dot_sigma_px", "dot_sigma_exposure_exponent", "dot_sigma_scale_exponent")
+#: Parameters the dot-level model does not use (its estimator does their work).
+TARGET_LEVEL_PARAMETERS = ("pixel_sigma_px", "pixel_sigma_range_px", "pixel_sigma_exponent",
+                           "pixel_sigma_range_exponent", "fab_gain", "fab_scale_gain", "fab_aniso_gain",
+                           "fab_noise_lateral_gain", "fab_noise_range_gain", "fab_residual_range_gain",
+                           "fab_residual_range_quad_gain")
+#: Start of the fit-rejection limit of the dot-level model [px]: the pipeline's
+#: own limit (``PipelineParams.max_reproj_px``), on the same residual.
+DOT_FIT_LIMIT_START_PX = 1.5
+
 #: Parameters that act only through the fabrication shape terms (``fab_shape``).
 SHAPE_PARAMETERS = ("fab_scale_gain", "fab_aniso_gain", "fab_fit_limit_px", "fab_fit_width",
                     "fab_noise_lateral_gain", "fab_noise_range_gain", "fab_residual_range_gain",
@@ -596,7 +653,7 @@ SHAPE_PARAMETERS = ("fab_scale_gain", "fab_aniso_gain", "fab_fit_limit_px", "fab
 
 def calibrate(table, out_json: str | os.PathLike | None = None, start: N.NoiseModelParams | None = None,
               names: Sequence[str] | None = None, steps: int = 1500,
-              learning_rate: float = 0.05, use_shape: bool = True) -> CalibrationResult:
+              learning_rate: float = 0.05, use_shape: bool = True, dot_model: bool = False) -> CalibrationResult:
     """Calibrate the statistical camera model on a table of rendered-image results.
 
     Args:
@@ -615,6 +672,11 @@ def calibrate(table, out_json: str | os.PathLike | None = None, start: N.NoiseMo
             batch runs without them use it: the shape-only parameters
             (:data:`SHAPE_PARAMETERS`) are dropped and the pixel-noise terms
             absorb what fabrication does to the estimate.
+        dot_model: Fit the dot-level model (``dot_model`` = 1 in the result:
+            the planar pose of the fabricated dots with centroid noise): its
+            parameters (:data:`DOT_PARAMETERS`) replace the target-level ones
+            (:data:`TARGET_LEVEL_PARAMETERS`); the rejection limit starts at
+            the pipeline's 1.5 px.
 
     Returns:
         The :class:`CalibrationResult` (``params`` is the new parameter set).
@@ -622,7 +684,20 @@ def calibrate(table, out_json: str | os.PathLike | None = None, start: N.NoiseMo
     reasons: dict[str, str] = {}
     if names is None:
         names, reasons = identifiable_parameters(table)
-    if not use_shape:
+    start = N.NoiseModelParams() if start is None else start
+    if dot_model:
+        start = start.replace(dot_model=1.0)
+        if float(start.fab_fit_limit_px) >= 1e3:
+            start = start.replace(fab_fit_limit_px=DOT_FIT_LIMIT_START_PX)
+        names = [nm for nm in names if nm not in TARGET_LEVEL_PARAMETERS]
+        for nm in TARGET_LEVEL_PARAMETERS:
+            reasons[nm] = "kept: not used by the dot-level model"
+    else:
+        start = start.replace(dot_model=0.0)
+        names = [nm for nm in names if nm not in DOT_PARAMETERS]
+        for nm in DOT_PARAMETERS:
+            reasons[nm] = "kept: used by the dot-level model only"
+    if not use_shape and not dot_model:
         names = [nm for nm in names if nm not in SHAPE_PARAMETERS]
         for nm in SHAPE_PARAMETERS:
             reasons[nm] = "kept: acts only through fab_shape (fit without it)"

@@ -83,6 +83,9 @@ SIZE_REF = C.focal_px(C.DEFAULT_LENS) / LIGHT_REF_RANGE
 #: fold_in constants of the fabrication-shape draws (see :func:`observe`).
 _FAB_NOISE_STREAM = 0x66616230
 _FAB_FIT_STREAM = 0x66616231
+#: fold_in constants of the dot-level model's draws.
+_DOT_NOISE_STREAM = 0x646F7430
+_DOT_FIT_STREAM = 0x646F7431
 
 
 def _tiny(x) -> jnp.ndarray:
@@ -224,6 +227,29 @@ class NoiseModelParams:
             number of pixels, so dots imaged smaller (farther, or a shorter
             lens) merge at a lower exposure. choice: 0.0, the threshold as
             before (renders: about 0.16).
+        dot_model: 1.0 selects the dot-level position model, 0.0 (the
+            default) the target-level one above. The dot-level model projects
+            each fabricated dot (``dot_offsets``, ``mask_shift`` given to
+            :func:`observe`) through the true camera pose, adds centroid noise
+            of ``dot_sigma_px`` per dot and axis, and solves the planar pose
+            the way the pipeline does (:func:`planar_pose`): fabrication and
+            pixel noise then reach the estimate through the estimator itself,
+            and the fit is rejected on its reprojection error against
+            ``fab_fit_limit_px`` (the pipeline's limit is 1.5 px). The
+            target-level terms (``pixel_sigma_*``, ``fab_gain``, the shape
+            gains) are then unused. A float, not a bool, so a parameter set
+            stays a pytree of floats (traced, vmapped, flat JSON). choice:
+            0.0, so default runs are as before; the calibrated file of
+            ``asal-batch validate`` sets it.
+        dot_sigma_px: Centroid noise of one dot per image axis [px] at
+            exposure 1 and the 12 mm lens at the VAP (dot-level model).
+            choice: 0.05 px (renders: 0.02 to 0.08 px: the blobs span
+            hundreds of pixels and the CCD noise averages out).
+        dot_sigma_exposure_exponent: ``dot_sigma_px`` is multiplied by
+            ``E^k`` (``E`` the exposure of :func:`log_exposure`). choice: 0.0.
+        dot_sigma_scale_exponent: ``dot_sigma_px`` is multiplied by
+            ``(s / s_ref)^k`` (``s`` the image scale, as for bleeding).
+            choice: 0.0.
     """
 
     pixel_sigma_px: float = 0.25
@@ -252,6 +278,10 @@ class NoiseModelParams:
     fab_residual_range_gain: float = 0.0
     exposure_bleed_size_exponent: float = 0.0
     fab_residual_range_quad_gain: float = 0.0
+    dot_model: float = 0.0
+    dot_sigma_px: float = 0.05
+    dot_sigma_exposure_exponent: float = 0.0
+    dot_sigma_scale_exponent: float = 0.0
 
     # -- immutable update and (de)serialisation -------------------------------
     def replace(self, **changes: Any) -> "NoiseModelParams":
@@ -537,7 +567,24 @@ def fit_probability(params: NoiseModelParams, fab_residual, depth, f_px):
     res = jnp.asarray(fab_residual)
     tiny = _tiny(res)
     res_px = res * f_px / jnp.maximum(jnp.asarray(depth, res.dtype), tiny)
-    z = (jnp.log(params.fab_fit_limit_px) - jnp.log(jnp.maximum(res_px, tiny))) / params.fab_fit_width
+    return fit_probability_px(params, res_px)
+
+
+def fit_probability_px(params: NoiseModelParams, residual_px):
+    """Probability that the pipeline accepts a pose fit of a given image residual.
+
+    Args:
+        params: Model parameters.
+        residual_px: Image residual [px] (the RMS reprojection error of the
+            planar pose, or the target-level model's ``rho * f / depth``).
+
+    Returns:
+        Logistic in the log residual about ``fab_fit_limit_px`` with width
+        ``fab_fit_width``.
+    """
+    res = jnp.asarray(residual_px)
+    tiny = _tiny(res)
+    z = (jnp.log(params.fab_fit_limit_px) - jnp.log(jnp.maximum(res, tiny))) / params.fab_fit_width
     return jax.nn.sigmoid(z)
 
 
@@ -755,6 +802,68 @@ def planar_pose(img):
     return jnp.where(first, ta, tb), jnp.where(first, ea, eb)
 
 
+def dot_sigma(params: NoiseModelParams, log_e, log_size):
+    """Centroid noise of one dot per image axis [px] (dot-level model).
+
+    Args:
+        params: Model parameters.
+        log_e: log exposure of the target image (:func:`log_exposure`).
+        log_size: ``log(s / s_ref)`` of its image scale (:func:`log_image_scale`).
+
+    Returns:
+        ``dot_sigma_px * E^a * (s / s_ref)^b``.
+    """
+    return params.dot_sigma_px * jnp.exp(params.dot_sigma_exposure_exponent * log_e
+                                         + params.dot_sigma_scale_exponent * log_size)
+
+
+def dot_pose_sensitivity(img):
+    """Per-axis gain from dot centroid noise to the planar pose's position.
+
+    Args:
+        img: (n_dots, 2) normalised image points (:func:`dot_image_points`).
+
+    Returns:
+        (3,) ``sqrt(sum_j (d position_k / d img_j)^2)`` [m per normalised
+        unit]: times the per-coordinate centroid noise (normalised, i.e.
+        ``dot_sigma / f``) it is the position's std per camera axis.
+    """
+    jac = jax.jacfwd(lambda q: planar_pose(q)[0])(jnp.asarray(img))
+    return jnp.sqrt(jnp.sum(jac * jac, axis=(1, 2)))
+
+
+def dot_level_position(params: NoiseModelParams, key, centre_c, u_c, v_c, dot_offsets, mask_shift, log_e,
+                       f_px):
+    """The dot-level model's position estimate of one target (camera frame, shadows excluded).
+
+    Args:
+        params: Model parameters.
+        key: PRNG key of this image (the model's draws fold fixed constants off it).
+        centre_c: True target centre in the camera frame (3,) [m].
+        u_c: Target u axis in the camera frame (3,).
+        v_c: Target v axis in the camera frame (3,).
+        dot_offsets: (n_dots, 2) dot placement errors in (u, v) [m], or None.
+        mask_shift: (2,) mask shift in (u, v) [m], or None.
+        log_e: log exposure of the image.
+        f_px: Focal length [px].
+
+    Returns:
+        ``(position, sigma, fit_ok)``: the estimate (3,) [m], the std its
+        centroid noise gives per camera axis (3,) [m], and whether the
+        pipeline would keep the fit (its reprojection error drawn against
+        ``fab_fit_limit_px``).
+    """
+    img = dot_image_points(centre_c, u_c, v_c, dot_offsets, mask_shift)
+    dtype = img.dtype
+    sig = dot_sigma(params, log_e, log_image_scale(centre_c, f_px)) / f_px
+    eps = jax.random.normal(jax.random.fold_in(key, _DOT_NOISE_STREAM), img.shape, dtype)
+    position, rms = planar_pose(img + sig * eps)
+    sigma = sig * dot_pose_sensitivity(img)
+    p_fit = fit_probability_px(params, rms * f_px)
+    fit_ok = jax.random.uniform(jax.random.fold_in(key, _DOT_FIT_STREAM), dtype=dtype) < p_fit
+    return position, sigma, fit_ok
+
+
 # ---------------------------------------------------------------------------
 # Geometry helpers
 # ---------------------------------------------------------------------------
@@ -837,6 +946,8 @@ def observe(
     fab_bias=None,
     shadow_scale=1.0,
     fab_shape=None,
+    dot_offsets=None,
+    mask_shift=None,
 ) -> ImageObservation:
     """Simulate the pose estimator on one image of one target.
 
@@ -862,6 +973,12 @@ def observe(
             and reject the
             pattern with probability ``1 - fit_probability(rho)``. None (the
             default) leaves all of it out: the model as it was before them.
+        dot_offsets: Per-dot placement errors of this target (n_dots, 2) in
+            (u, v) [m], for the dot-level model (``params.dot_model`` = 1,
+            see :func:`dot_level_position`); None: that model sees a perfect
+            target. With ``dot_model`` = 0 they are not used.
+        mask_shift: Mask shift of this target (2,) in (u, v) [m], for the
+            dot-level model; None: none.
 
     Returns:
         The :class:`ImageObservation`.
@@ -929,6 +1046,7 @@ def observe(
     lateral = jnp.stack([sigma_lat * eps[0], sigma_lat * eps[1], jnp.zeros((), dtype)])
     position = (mean_c + lateral) * (1.0 + rel_sigma_z * eps[2])
     position_sigma = jnp.stack([sigma_lat, sigma_lat, rel_sigma_z * depth])
+    detected_optics = detected
     if fab_shape is not None:
         # Static branch: without shape terms the original model is untouched
         # (same draws, same numbers). Their draws take keys folded off the
@@ -951,6 +1069,15 @@ def observe(
         p_fit = fit_probability(params, shape[2], depth, intr.f_px)
         fit_ok = jax.random.uniform(jax.random.fold_in(key, _FAB_FIT_STREAM), dtype=dtype) < p_fit
         detected = detected & fit_ok
+    # Dot-level model: computed always and selected by the (traced) flag, so a
+    # parameter set can switch it without a new trace; with dot_model = 0 the
+    # outputs above are untouched.
+    pos_d, sigma_d, fit_d = dot_level_position(params, key, centre_c, u_c, v_c, dot_offsets, mask_shift, log_e,
+                                               intr.f_px)
+    use_dots = params.dot_model > 0.5
+    position = jnp.where(use_dots, pos_d + vector_to_camera(shadow_w, cam_rot), position)
+    position_sigma = jnp.where(use_dots, sigma_d, position_sigma)
+    detected = jnp.where(use_dots, detected_optics & fit_d, detected)
 
     # -- angles ---------------------------------------------------------------
     true_angles = target_angles(n_c, u_c)
@@ -990,6 +1117,8 @@ def select_target(
     fab_bias=None,
     shadow_scale=1.0,
     fab_shape=None,
+    dot_offsets=None,
+    mask_shift=None,
 ) -> Selection:
     """Target identification among candidate targets in one image (paper §7).
 
@@ -1017,6 +1146,9 @@ def select_target(
         shadow_scale: Multiplier of the shadow bias.
         fab_shape: Per-candidate fabrication shape terms (K, 3) (see
             :func:`observe`); None leaves them out.
+        dot_offsets: Per-candidate dot placement errors (K, n_dots, 2) [m]
+            for the dot-level model; None: perfect targets.
+        mask_shift: Per-candidate mask shifts (K, 2) [m]; None: none.
 
     Returns:
         The :class:`Selection`.
@@ -1025,15 +1157,17 @@ def select_target(
     dtype = jnp.result_type(jnp.asarray(cam_pos), jnp.float32)
     fab = jnp.zeros((n_cand, 3), dtype) if fab_bias is None else jnp.asarray(fab_bias, dtype)
     k_cands = jax.random.split(key, n_cand)
+    dots = jnp.zeros((n_cand,) + DOT_UV.shape, dtype) if dot_offsets is None else jnp.asarray(dot_offsets, dtype)
+    mask = jnp.zeros((n_cand, 2), dtype) if mask_shift is None else jnp.asarray(mask_shift, dtype)
+
+    def one(k, cand, fab_k, shape_k, dots_k, mask_k):
+        return observe(params, k, cam_pos, cam_rot, cand, intensity, intr, fab_k, shadow_scale, shape_k,
+                       dots_k, mask_k)
+
     if fab_shape is None:
-        obs = jax.vmap(observe, in_axes=(None, 0, None, None, 0, None, None, 0, None))(
-            params, k_cands, cam_pos, cam_rot, candidates, intensity, intr, fab, shadow_scale
-        )
+        obs = jax.vmap(lambda k, c, f, d, m: one(k, c, f, None, d, m))(k_cands, candidates, fab, dots, mask)
     else:
-        obs = jax.vmap(observe, in_axes=(None, 0, None, None, 0, None, None, 0, None, 0))(
-            params, k_cands, cam_pos, cam_rot, candidates, intensity, intr, fab, shadow_scale,
-            jnp.asarray(fab_shape, dtype),
-        )
+        obs = jax.vmap(one)(k_cands, candidates, fab, jnp.asarray(fab_shape, dtype), dots, mask)
     eligible = obs.detected & jnp.asarray(pattern_ok, bool)
     dist = jnp.linalg.norm(jnp.asarray(candidates.centre, dtype) - jnp.asarray(ee_midpoint, dtype), axis=-1)
     best = jnp.argmin(jnp.where(eligible, dist, jnp.inf))
