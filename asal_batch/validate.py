@@ -127,11 +127,14 @@ class Cell:
 
 #: Grid presets: ranges, held-out ranges, fixed levels of the lighting block,
 #: fabrication levels of the fabrication block (variable light), lenses,
-#: images per cell.
+#: images per cell, and (optionally) images per held-out cell. choice for the
+#: full grid: 72 and 120 poses -- a cell's spread is judged to 20 %, and the
+#: 90 % interval of a sample std from 120 poses is about +/-11 % (from 24 it
+#: is +/-25 %, wider than the criterion).
 GRIDS = {
     "full": {"ranges": (12.0, 10.5, 9.0, 7.5, 5.75), "held_out": (10.5, 7.5),
              "fixed_levels": (0.25, 1.0, 2.0), "fab_levels": ((0.0, 0.0), (0.03, 0.0), (0.01, 0.03)),
-             "lenses": ("12mm", "6mm"), "images": 12},
+             "lenses": ("12mm", "6mm"), "images": 72, "held_out_images": 120},
     "quick": {"ranges": (12.0, 9.5, 7.0, 5.75), "held_out": (9.5,), "fixed_levels": (1.0,),
               "fab_levels": ((0.03, 0.0),), "lenses": ("12mm",), "images": 5},
     "tiny": {"ranges": (12.0, 9.0, 7.0), "held_out": (9.0,), "fixed_levels": (),
@@ -517,7 +520,7 @@ def _image_rows(shooter: InstallShooter, cell: Cell, cell_index: int, image: int
 
 
 def render_images(cells: Sequence[Cell], images_per_cell: int, seed: int = 0, progress: bool = True,
-                  plan=None, install: int = DEFAULT_INSTALL):
+                  plan=None, install: int = DEFAULT_INSTALL, held_out_images: int | None = None):
     """Render, expose and run the pipeline on every image of the grid.
 
     Args:
@@ -528,6 +531,7 @@ def render_images(cells: Sequence[Cell], images_per_cell: int, seed: int = 0, pr
         progress: Show a tqdm bar on stderr.
         plan: Assembly plan (the default plan if None).
         install: Install number.
+        held_out_images: Poses per held-out cell (``images_per_cell`` if None).
 
     Returns:
         ``(images, wall_s)``: the per-image DataFrame and the loop's wall time.
@@ -543,12 +547,15 @@ def render_images(cells: Sequence[Cell], images_per_cell: int, seed: int = 0, pr
     shooters: dict[str, InstallShooter] = {}
     t0 = time.perf_counter()
     try:
-        with tqdm(total=len(cells) * images_per_cell, desc="render+ccd+pipeline", unit="pose",
+        def count(cell):
+            return int(held_out_images) if held_out_images and cell.split == "held_out" else int(images_per_cell)
+
+        with tqdm(total=sum(count(c) for c in cells), desc="render+ccd+pipeline", unit="pose",
                   file=sys.stderr, disable=not progress) as bar:
             for ci, cell in enumerate(cells):
                 if cell.lens not in shooters:
                     shooters[cell.lens] = InstallShooter(plan, install, cell.lens)
-                for k in range(images_per_cell):
+                for k in range(count(cell)):
                     rows.extend(_image_rows(shooters[cell.lens], cell, ci, k, seed))
                     bar.update(1)
     finally:
@@ -581,8 +588,10 @@ def add_predictions(images, params_by_label: dict):
     for label, (params, use_shape) in params_by_label.items():
         mo = K.image_moments(params, batch, use_shape)
         out[f"model_{label}_p_det"] = np.asarray(mo.p_detect, float)
-        mean = np.asarray(mo.mean, float) / C.INCH
-        sd = np.asarray(mo.sigma, float) / C.INCH
+        # Over both IPPE branches (dot-level model), and with the outlier mixture.
+        mean = np.asarray(mo.mixture_mean(), float) / C.INCH
+        pi, k = float(params.outlier_prob), float(params.outlier_scale)
+        sd = np.asarray(mo.mixture_sigma(), float) / C.INCH * math.sqrt(1.0 - pi + pi * k * k)
         for j, ax in enumerate(AXES):
             out[f"model_{label}_mean_{ax}_in"] = mean[:, j]
             out[f"model_{label}_sd_{ax}_in"] = sd[:, j]
@@ -889,9 +898,9 @@ def _calibration_md(res, acc_cal, acc_def, acc_fit, images, res_ns, acc_ns) -> s
         d, s, f = getattr(default, name), getattr(res.start, name), getattr(res.params, name)
         why = res.reasons.get(name, "kept: not identified by these images")
         out.append(f"| {name} | {d:.5g} | {s:.5g} | {f:.5g} | {'yes' if name in res.names else 'no'} | {why} |")
-    out += ["", ("Lengths in metres as in `NoiseModelParams`. The fabrication shape terms (`fab_scale_gain`, "
-            "`fab_aniso_gain`, `fab_fit_*`, `fab_noise_*`) act only when the sensor is given `fab_shape` "
-            "(`noise.fabrication_terms` of per-dot offsets)."), "",
+    out += ["", ("Lengths in metres as in `NoiseModelParams`. With `dot_model = 1` the target-level terms "
+            "(`pixel_sigma_*`, `fab_gain`, the shape gains) are unused; `fab_fit_limit_px` is the limit on "
+            "the planar pose's RMS reprojection error (the pipeline's is 1.5 px)."), "",
             "## Acceptance (held-out cells)", "",
             (f"Criteria: per-axis spread within {SPREAD_TOLERANCE:.0%} (|model sd / pipeline sd - 1|), bias "
             f"within {BIAS_TOLERANCE_IN} in, detection probability within {DETECTION_TOLERANCE}. Spread and "
@@ -900,19 +909,21 @@ def _calibration_md(res, acc_cal, acc_def, acc_fit, images, res_ns, acc_ns) -> s
             "few images per cell a 20 % criterion is at the edge of what the sample resolves."), "",
             "Calibrated parameters:", "", _summary_md(acceptance_summary(acc_cal)), "",
             "Default parameters (for comparison):", "", _summary_md(acceptance_summary(acc_def)), "",
-            ("Calibrated without the fabrication shape terms (`noise_params_no_shape.json`, for batch runs "
-             "that do not pass `fab_shape`; mean NLL per image "
+            ("The target-level model with its fabrication shape terms, calibrated the same way "
+             "(`noise_params_target.json`, for comparison; mean NLL per image "
              f"{res_ns.nll_start:.4f} -> {res_ns.nll_end:.4f}):"), "",
             _summary_md(acceptance_summary(acc_ns)), "",
-            ("**Use `noise_params.json` only with `fab_shape`**: its pixel-noise terms are tiny because the "
-             "shape terms carry the fabrication's range error; without `fab_shape` it would make the batch "
-             "runs far more accurate than the pipeline. Without `fab_shape` use `noise_params_no_shape.json`."),
+            ("`noise_params.json` is the dot-level model (`dot_model = 1`): every batch episode projects its "
+             "drawn per-dot offsets and mask shift through the true camera pose and solves the pipeline's "
+             "planar pose (`noise.planar_pose`, IPPE in JAX), so fabrication reaches the estimate through the "
+             "estimator itself; only the centroid noise, the lighting thresholds and the fit-rejection limit "
+             "are fitted."),
             "",
             "Calibrated parameters on the fit cells (in-sample):", "", _summary_md(acceptance_summary(acc_fit)), "",
             _acceptance_md(acc_cal, "Held-out cells, calibrated parameters"), "",
             _acceptance_md(acc_def, "Held-out cells, default parameters"), "",
-            _acceptance_md(acc_ns, "Held-out cells, calibrated without the shape terms"), "",
-            "## Parameters of the fit without the shape terms", "",
+            _acceptance_md(acc_ns, "Held-out cells, target-level model with shape terms"), "",
+            "## Parameters of the target-level fit", "",
             "| parameter | fitted | fitted? |", "|---|---|---|"]
     for name in NoiseModelParams.field_names():
         out.append(f"| {name} | {getattr(res_ns.params, name):.5g} | {'yes' if name in res_ns.names else 'no'} |")
@@ -1036,7 +1047,8 @@ def run_validation(out_dir, quick: bool = False, seed: int = 0, progress: bool =
         ``calibration`` (the CalibrationResult), ``acceptance`` (criterion ->
         (passed, judged) on the held-out cells, calibrated) and
         ``acceptance_default`` (the same for the default parameters),
-        ``params_no_shape`` / ``acceptance_no_shape`` (the fit without the
+        ``params_target`` / ``acceptance_target`` (the fit of the target-level
+        model with its shape terms, for comparison; formerly without the
         fabrication shape terms).
     """
 
@@ -1055,11 +1067,13 @@ def run_validation(out_dir, quick: bool = False, seed: int = 0, progress: bool =
         from asal_batch.truss.script import load_plan
 
         plan = load_plan()
-    images, wall = render_images(cells_grid, n_per, seed=seed, progress=progress, plan=plan)
+    n_held = max(n_per, int(GRIDS[preset].get("held_out_images", 0)))
+    images, wall = render_images(cells_grid, n_per, seed=seed, progress=progress, plan=plan,
+                                 held_out_images=n_held)
     if matched is None:
         matched = preset != "tiny"
-    header = (f"Grid `{preset}`: {len(cells_grid)} cells x {n_per} poses x camera sides = {len(images)} "
-              f"rendered images of install {DEFAULT_INSTALL}, seed {seed}.")
+    header = (f"Grid `{preset}`: {len(cells_grid)} cells x {n_per} poses ({n_held} per held-out cell) x "
+              f"camera sides = {len(images)} rendered images of install {DEFAULT_INSTALL}, seed {seed}.")
     return _analyse(images, out, wall, load_start, header, steps=steps, matched=matched,
                     quick=preset != "full", seed=seed, plan=plan, progress=progress)
 
@@ -1097,19 +1111,20 @@ def _analyse(images, out: Path, wall: float, load_start: str, header: str, steps
 
     t_stage = time.perf_counter()
     fit_rows = images[images["split"] == "fit"]
-    res = K.calibrate(fit_rows, out / "noise_params.json", steps=steps)
-    # The same fit for the model without the shape terms: what batch runs that
-    # do not pass fab_shape can load today.
-    res_ns = K.calibrate(fit_rows, out / "noise_params_no_shape.json", steps=steps, use_shape=False)
+    # The dot-level model (the pipeline's own estimator on the fabricated dots)
+    # is the calibrated model; the target-level model with its fabrication
+    # shape terms is fitted beside it for comparison.
+    res = K.calibrate(fit_rows, out / "noise_params.json", steps=steps, dot_model=True)
+    res_ns = K.calibrate(fit_rows, out / "noise_params_target.json", steps=steps, use_shape=True)
     t_cal = time.perf_counter() - t_stage
     t_stage = time.perf_counter()
     images = add_predictions(images, {"default": (NoiseModelParams(), False), "calibrated": (res.params, True),
-                                      "no_shape": (res_ns.params, False)})
-    cells = summarise_cells(images, ["default", "calibrated", "no_shape"])
+                                      "target": (res_ns.params, True)})
+    cells = summarise_cells(images, ["default", "calibrated", "target"])
     held = cells[cells["split"] == "held_out"]
     acc_cal = acceptance_table(held, "calibrated")
     acc_def = acceptance_table(held, "default")
-    acc_ns = acceptance_table(held, "no_shape")
+    acc_ns = acceptance_table(held, "target")
     acc_fit = acceptance_table(cells[cells["split"] == "fit"], "calibrated")
 
     files = []
@@ -1121,7 +1136,7 @@ def _analyse(images, out: Path, wall: float, load_start: str, header: str, steps
                                         encoding="utf-8")
     files += ["images.csv", "cells.csv", "acceptance.csv", "cells.md", "calibration.md", "performance.md",
               "noise_params.json",
-              "noise_params_no_shape.json"]
+              "noise_params_target.json"]
     files += _figures(images, cells, out)
     t_report = time.perf_counter() - t_stage
     t_matched = time.perf_counter()
@@ -1136,14 +1151,15 @@ def _analyse(images, out: Path, wall: float, load_start: str, header: str, steps
     report = ["# Vision validation study", "",
               header, "",
               "- `cells.md` / `cells.csv`: per cell and side, pipeline vs model (default and calibrated)",
-              ("- `calibration.md`, `noise_params.json` (with `fab_shape`), `noise_params_no_shape.json`, "
+              ("- `calibration.md`, `noise_params.json` (the dot-level model), `noise_params_target.json` "
+               "(the target-level model with fabrication shape terms, for comparison), "
                "`acceptance.csv`: the fits, the split, the acceptance table"),
               "- `images.csv`: one row per rendered image (the calibration's input)",
               "- `errors_hist_qq.png`, `detection_vs_range.png`, `spread_vs_range.png`: figures",
               "- `performance.md`: images per second", "",
               "## Acceptance on the held-out cells", "",
               "Calibrated (with `fab_shape`, `noise_params.json`):", "", _summary_md(summ), "",
-              "Calibrated without the shape terms (`noise_params_no_shape.json`):", "",
+              "Target-level model with shape terms, calibrated (`noise_params_target.json`):", "",
               _summary_md(acceptance_summary(acc_ns)), "",
               "Default parameters:", "", _summary_md(summ_def), "",
               "## Rendering notes", "",
@@ -1163,7 +1179,7 @@ def _analyse(images, out: Path, wall: float, load_start: str, header: str, steps
                                         encoding="utf-8")
     return {"out_dir": str(out), "files": files, "n_images": len(images), "images_per_s": len(images) / wall,
             "params": res.params, "calibration": res, "acceptance": summ, "acceptance_default": summ_def,
-            "params_no_shape": res_ns.params, "acceptance_no_shape": acceptance_summary(acc_ns)}
+            "params_target": res_ns.params, "acceptance_target": acceptance_summary(acc_ns)}
 
 
 # ---------------------------------------------------------------------------
@@ -1192,8 +1208,8 @@ def run_validate(args) -> int:
     print(f"validation: {res['n_images']} images ({res['images_per_s']:.2f} images/s), "
           f"{time.perf_counter() - t0:.0f} s; report in {res['out_dir']}")
     for k, (p, n) in res["acceptance"].items():
-        ns, de = res["acceptance_no_shape"][k], res["acceptance_default"][k]
-        print(f"  held-out {k:9s}: {p}/{n} cells pass (no shape terms {ns[0]}/{ns[1]}, "
+        ns, de = res["acceptance_target"][k], res["acceptance_default"][k]
+        print(f"  held-out {k:9s}: {p}/{n} cells pass (target-level model {ns[0]}/{ns[1]}, "
               f"default params {de[0]}/{de[1]})")
     print("  calibrated parameters: " + json.dumps({k: round(v, 6) for k, v in res["params"].to_dict().items()}))
     return 0

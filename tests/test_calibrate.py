@@ -171,7 +171,7 @@ def test_tiny_rendered_grid_calibrates_and_reports(tmp_path, plan):
     assert cal.n_images == 12 and cal.n_detected >= 8
     assert cal.nll_end < cal.nll_start
     for name in ("images.csv", "cells.csv", "cells.md", "calibration.md", "noise_params.json",
-                 "noise_params_no_shape.json", "acceptance.csv", "performance.md", "report.md", "errors_hist_qq.png",
+                 "noise_params_target.json", "acceptance.csv", "performance.md", "report.md", "errors_hist_qq.png",
                  "detection_vs_range.png", "spread_vs_range.png"):
         path = tmp_path / name
         assert path.is_file() and path.stat().st_size > 0, name
@@ -183,7 +183,7 @@ def test_tiny_rendered_grid_calibrates_and_reports(tmp_path, plan):
     assert set(K.REQUIRED_COLUMNS) <= set(images.columns)
     assert set(images["split"]) == {"fit", "held_out"}
     assert N.NoiseModelParams.load_json(tmp_path / "noise_params.json") == res["params"]
-    assert N.NoiseModelParams.load_json(tmp_path / "noise_params_no_shape.json") == res["params_no_shape"]
+    assert N.NoiseModelParams.load_json(tmp_path / "noise_params_target.json") == res["params_target"]
     assert "images/s" in (tmp_path / "performance.md").read_text()
     assert "Acceptance" in (tmp_path / "calibration.md").read_text()
     assert "Matched episodes" in (tmp_path / "report.md").read_text()

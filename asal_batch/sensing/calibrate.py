@@ -124,11 +124,14 @@ TRANSFORMS = {
     "dot_sigma_px": "log",
     "dot_sigma_exposure_exponent": "real",
     "dot_sigma_scale_exponent": "real",
+    "dot_saturated_sigma_px": "log",
+    "dot_saturation_exposure": "log",
 }
 #: Start values for parameters whose default switches their term off (a gain
 #: of 0 has no log, a limit of 1e6 px has no gradient). choice: round values
 #: of the size the renders show.
 FIT_START = {
+    "dot_saturated_sigma_px": 0.05,
     "fab_scale_gain": 1.0,  # depth from apparent size: the scale error is a range error
     "fab_aniso_gain": 0.3,
     "fab_fit_limit_px": 3.0,
@@ -167,6 +170,11 @@ class ImageBatch(NamedTuple):
         dot_gain: Its per-axis sensitivity to centroid noise
             (:func:`~asal_batch.sensing.noise.dot_pose_sensitivity`) (n, 3).
         dot_rms: Its RMS reprojection error, normalised units (n,).
+        dot_alt: The other IPPE branch's position (n, 3) [m].
+        dot_gap: The branches' reprojection-error difference (n,), normalised.
+        dot_gap_gain: Norm of that difference's gradient in the image points
+            (n,): with centroid noise ``s`` (normalised) the pipeline keeps the
+            other branch with probability ``Phi(-gap / (s * gain))``.
         shadow_scale: Shadow multiplier (n,).
         detected: 1.0 where the pipeline reported the own target (n,).
         err: Pipeline error ``est - p`` (n, 3) [m], 0 where not detected.
@@ -183,6 +191,9 @@ class ImageBatch(NamedTuple):
     dot_position: jnp.ndarray
     dot_gain: jnp.ndarray
     dot_rms: jnp.ndarray
+    dot_alt: jnp.ndarray
+    dot_gap: jnp.ndarray
+    dot_gap_gain: jnp.ndarray
     shadow_scale: jnp.ndarray
     detected: jnp.ndarray
     err: jnp.ndarray
@@ -208,6 +219,17 @@ class Moments(NamedTuple):
     p_lit: jnp.ndarray
     p_bleed: jnp.ndarray
     p_fit: jnp.ndarray
+    mean_alt: jnp.ndarray
+    p_alt: jnp.ndarray
+
+    def mixture_mean(self):
+        """Mean error over both IPPE branches (n, 3) [m]."""
+        return self.mean + self.p_alt[:, None] * (self.mean_alt - self.mean)
+
+    def mixture_sigma(self):
+        """Per-axis std over both IPPE branches (n, 3) [m] (outliers excluded)."""
+        q = self.p_alt[:, None]
+        return jnp.sqrt(self.sigma**2 + q * (1.0 - q) * (self.mean_alt - self.mean) ** 2)
 
 
 @dataclasses.dataclass
@@ -272,7 +294,7 @@ def batch_from_table(df) -> ImageBatch:
     fab_bias, fab_shape = N.fabrication_terms(dots, mask)
     # The dot-level model's geometry does not depend on the parameters: solved
     # once here, not at every step of the fit.
-    dot_position, dot_gain, dot_rms = _dot_geometry(p, u, v, dots, mask)
+    dot_position, dot_gain, dot_rms, dot_alt, dot_gap, dot_gap_gain = _dot_geometry(p, u, v, dots, mask)
     f_px = np.array([C.focal_px(str(lens)) for lens in df["lens"]], dtype=np.float32)
     w, h = float(C.IMAGE_WIDTH_PX), float(C.IMAGE_HEIGHT_PX)
     ones = np.ones(n_img, np.float32)
@@ -287,7 +309,7 @@ def batch_from_table(df) -> ImageBatch:
     return ImageBatch(
         p=p, u=u, v=v, n=nn, intensity=cols(["intensity"])[:, 0], intr=intr,
         fab_bias=fab_bias, fab_shape=fab_shape, dot_position=dot_position, dot_gain=dot_gain,
-        dot_rms=dot_rms, shadow_scale=jnp.asarray(shadow, jnp.float32),
+        dot_rms=dot_rms, dot_alt=dot_alt, dot_gap=dot_gap, dot_gap_gain=dot_gap_gain, shadow_scale=jnp.asarray(shadow, jnp.float32),
         detected=jnp.asarray(detected, jnp.float32), err=jnp.asarray(err, jnp.float32))
 
 
@@ -297,8 +319,12 @@ def _dot_geometry(p, u, v, dots, mask):
 
     def one(p, u, v, d, m):
         img = N.dot_image_points(p, u, v, d, m)
-        pos, rms = N.planar_pose(img)
-        return pos, N.dot_pose_sensitivity(img), rms
+        ta, ea, tb, eb = N.planar_pose_branches(img)
+        first = ea <= eb
+        gap_fn = lambda q: jnp.abs(jnp.subtract(*N.planar_pose_branches(q)[1::2]))  # noqa: E731
+        grad = jax.grad(gap_fn)(img)
+        return (jnp.where(first, ta, tb), N.dot_pose_sensitivity(img), jnp.minimum(ea, eb),
+                jnp.where(first, tb, ta), jnp.abs(ea - eb), jnp.sqrt(jnp.sum(grad * grad)))
 
     return jax.vmap(one)(p, u, v, dots, mask)
 
@@ -307,7 +333,7 @@ def _dot_geometry(p, u, v, dots, mask):
 # The model's moments per image
 # ---------------------------------------------------------------------------
 def _one_image(params: N.NoiseModelParams, p, u, v, n, intensity, intr, fab_bias, fab_shape, dot_position,
-               dot_gain, dot_rms, shadow_scale, use_shape: bool):
+               dot_gain, dot_rms, dot_alt, dot_gap, dot_gap_gain, shadow_scale, use_shape: bool):
     """Moments of one image (camera frame); mirrors ``noise.observe`` term by term."""
     dtype = p.dtype
     tiny = N._tiny(p)
@@ -350,13 +376,18 @@ def _one_image(params: N.NoiseModelParams, p, u, v, n, intensity, intr, fab_bias
     # dots, centroid noise through the estimator's sensitivity, rejection on
     # the reprojection error.
     use_dots = params.dot_model > 0.5
-    sig_d = N.dot_sigma(params, log_e, N.log_image_scale(p, intr.f_px)) / intr.f_px * dot_gain
+    s_norm = N.dot_sigma(params, log_e, N.log_image_scale(p, intr.f_px)) / intr.f_px
+    sig_d = s_norm * dot_gain
     p_fit_d = N.fit_probability_px(params, dot_rms * intr.f_px)
+    # The noise may make the other IPPE branch the smaller-error one.
+    p_alt = jax.scipy.stats.norm.cdf(-dot_gap / jnp.maximum(s_norm * dot_gap_gain, tiny))
+    mean_alt = jnp.where(use_dots, dot_alt + shadow_c - p, mean_err)
+    p_alt = jnp.where(use_dots, p_alt, 0.0)
     mean_err = jnp.where(use_dots, dot_position + shadow_c - p, mean_err)
     sigma = jnp.where(use_dots, jnp.maximum(sig_d, tiny), sigma)
     p_fit = jnp.where(use_dots, p_fit_d, p_fit)
     p_det = in_view.astype(dtype) * p_lit * (1.0 - p_bleed) * p_fit
-    return mean_err, sigma, p_det, in_view, p_lit, p_bleed, p_fit
+    return mean_err, sigma, p_det, in_view, p_lit, p_bleed, p_fit, mean_alt, p_alt
 
 
 @functools.partial(jax.jit, static_argnames=("use_shape",))
@@ -374,9 +405,10 @@ def image_moments(params: N.NoiseModelParams, batch: ImageBatch, use_shape: bool
         The :class:`Moments`.
     """
     one = functools.partial(_one_image, use_shape=use_shape)
-    out = jax.vmap(one, in_axes=(None,) + (0,) * 12)(
+    out = jax.vmap(one, in_axes=(None,) + (0,) * 15)(
         params, batch.p, batch.u, batch.v, batch.n, batch.intensity, batch.intr, batch.fab_bias,
-        batch.fab_shape, batch.dot_position, batch.dot_gain, batch.dot_rms, batch.shadow_scale)
+        batch.fab_shape, batch.dot_position, batch.dot_gain, batch.dot_rms, batch.dot_alt, batch.dot_gap,
+        batch.dot_gap_gain, batch.shadow_scale)
     return Moments(*out)
 
 
@@ -403,12 +435,21 @@ def negative_log_likelihood(params: N.NoiseModelParams, batch: ImageBatch, use_s
     nll_det = -(y * jnp.log(p) + (1.0 - y) * jnp.log1p(-p))
     z = (batch.err - mo.mean) / mo.sigma
     log_n = -0.5 * z**2 - jnp.log(mo.sigma) - 0.5 * math.log(2.0 * math.pi)
+    # Dot-level model: the pipeline may keep the other IPPE branch (the three
+    # axes jump together), a per-image two-component mixture.
+    z_alt = (batch.err - mo.mean_alt) / mo.sigma
+    log_alt = -0.5 * z_alt**2 - jnp.log(mo.sigma) - 0.5 * math.log(2.0 * math.pi)
+    q = jnp.clip(mo.p_alt, 0.0, 1.0 - P_CLIP)
+    joint = jnp.logaddexp(jnp.log1p(-q) + jnp.sum(log_n, axis=-1),
+                          jnp.log(jnp.maximum(q, P_CLIP * P_CLIP)) + jnp.sum(log_alt, axis=-1))
+    joint = jnp.where(mo.p_alt > 0.0, joint, jnp.sum(log_n, axis=-1))
     if mixture:
         k = params.outlier_scale
         log_out = -0.5 * (z / k) ** 2 - jnp.log(mo.sigma * k) - 0.5 * math.log(2.0 * math.pi)
         pi = jnp.clip(params.outlier_prob, P_CLIP, 1.0 - P_CLIP)
         log_n = jnp.logaddexp(jnp.log1p(-pi) + log_n, jnp.log(pi) + log_out)
-    nll_pos = -jnp.sum(log_n, axis=-1) * y
+        joint = jnp.sum(log_n, axis=-1)
+    nll_pos = -joint * y
     return jnp.mean(nll_det + nll_pos)
 
 
@@ -523,6 +564,11 @@ def identifiable_parameters(df, min_events: int = 3, min_width_events: int = 10)
     s_span = float(np.exp(scale[det].max() - scale[det].min())) if n_ok else 1.0
     decide("dot_sigma_scale_exponent", n_ok >= 10 and s_span >= 1.3,
            f"detected image scales span a ratio of {s_span:.2f}", f"image-scale ratio {s_span:.2f} < 1.3")
+    sat = df["saturated"].to_numpy().astype(bool) if "saturated" in df.columns else np.zeros(len(df), bool)
+    n_sat, n_uns = int(np.sum(det & sat)), int(np.sum(det & ~sat))
+    for nm in ("dot_saturated_sigma_px", "dot_saturation_exposure"):
+        decide(nm, n_sat >= 10 and n_uns >= 10, f"{n_sat} saturated and {n_uns} unsaturated poses",
+               f"{n_sat} saturated, {n_uns} unsaturated poses (< 10)")
     reasons["shadow_gain"] = "kept: renders carry no shadow of a mask thickness"
     reasons["beam_exponent"] = "kept: pose perturbations too small to identify the off-axis falloff"
     reasons["outlier_prob"] = "kept: not asked for (no heavy tail fitted)"
@@ -635,7 +681,8 @@ def fit(batch: ImageBatch, start: N.NoiseModelParams | None = None, names: Seque
 
 
 #: Parameters of the dot-level model only (``dot_model`` = 1).
-DOT_PARAMETERS = ("dot_sigma_px", "dot_sigma_exposure_exponent", "dot_sigma_scale_exponent")
+DOT_PARAMETERS = ("dot_sigma_px", "dot_sigma_exposure_exponent", "dot_sigma_scale_exponent",
+                  "dot_saturated_sigma_px", "dot_saturation_exposure")
 #: Parameters the dot-level model does not use (its estimator does their work).
 TARGET_LEVEL_PARAMETERS = ("pixel_sigma_px", "pixel_sigma_range_px", "pixel_sigma_exponent",
                            "pixel_sigma_range_exponent", "fab_gain", "fab_scale_gain", "fab_aniso_gain",
@@ -692,6 +739,7 @@ def calibrate(table, out_json: str | os.PathLike | None = None, start: N.NoiseMo
         names = [nm for nm in names if nm not in TARGET_LEVEL_PARAMETERS]
         for nm in TARGET_LEVEL_PARAMETERS:
             reasons[nm] = "kept: not used by the dot-level model"
+
     else:
         start = start.replace(dot_model=0.0)
         names = [nm for nm in names if nm not in DOT_PARAMETERS]

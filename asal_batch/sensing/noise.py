@@ -83,9 +83,13 @@ SIZE_REF = C.focal_px(C.DEFAULT_LENS) / LIGHT_REF_RANGE
 #: fold_in constants of the fabrication-shape draws (see :func:`observe`).
 _FAB_NOISE_STREAM = 0x66616230
 _FAB_FIT_STREAM = 0x66616231
+#: Logistic width in log exposure of the onset of saturated-dot centroid
+#: noise (``dot_saturated_sigma_px``). choice: 0.1, as the bleed transition.
+DOT_SATURATION_WIDTH = 0.1
 #: fold_in constants of the dot-level model's draws.
 _DOT_NOISE_STREAM = 0x646F7430
 _DOT_FIT_STREAM = 0x646F7431
+_DOT_OUTLIER_STREAM = 0x646F7432
 
 
 def _tiny(x) -> jnp.ndarray:
@@ -250,6 +254,13 @@ class NoiseModelParams:
         dot_sigma_scale_exponent: ``dot_sigma_px`` is multiplied by
             ``(s / s_ref)^k`` (``s`` the image scale, as for bleeding).
             choice: 0.0.
+        dot_saturated_sigma_px: Extra centroid noise of saturated dots [px],
+            added in quadrature with weight ``sigmoid((log E - log
+            dot_saturation_exposure) / DOT_SATURATION_WIDTH)``: a clipped dot's
+            centroid comes from the edge of its plateau, not its intensity
+            profile. choice: 0.0 (renders: about 1.7 px above E = 1.9).
+        dot_saturation_exposure: Exposure at which that noise is half on.
+            choice: 1.0.
     """
 
     pixel_sigma_px: float = 0.25
@@ -282,6 +293,8 @@ class NoiseModelParams:
     dot_sigma_px: float = 0.05
     dot_sigma_exposure_exponent: float = 0.0
     dot_sigma_scale_exponent: float = 0.0
+    dot_saturated_sigma_px: float = 0.0
+    dot_saturation_exposure: float = 1.0
 
     # -- immutable update and (de)serialisation -------------------------------
     def replace(self, **changes: Any) -> "NoiseModelParams":
@@ -756,26 +769,18 @@ def _plane_translation(obj, img, rot):
     return jnp.linalg.solve(rows.T @ rows, rows.T @ rhs)
 
 
-def planar_pose(img):
-    """The pipeline's planar pose of the nominal dot pattern from normalised image points.
-
-    A pure-JAX transcription of the estimator :mod:`asal_batch.sensing.pipeline`
-    calls (``cv2.solvePnPGeneric`` with ``SOLVEPNP_IPPE``): the model is
-    centred on its dot centroid, the homography estimated (:func:`_homography`),
-    both IPPE rotations read off it, each given its least-squares translation,
-    and the pose of the smaller reprojection error kept. Fed the exact images
-    of a fabricated target's dots it returns what the pipeline would report
-    from perfect centroids, so fabrication errors become pose errors the way
-    the real estimator turns them, without a rendered image.
+def planar_pose_branches(img):
+    """Both IPPE poses of the nominal dot pattern (see :func:`planar_pose`).
 
     Args:
-        img: (n_dots, 2) normalised image points of the dots, :data:`DOT_UV` order.
+        img: (n_dots, 2) normalised image points of the dots.
 
     Returns:
-        ``(position, rms)``: the target centre (the model origin) in the camera
-        frame (3,) [m] and the RMS reprojection error of the kept pose in
-        normalised units, as OpenCV reports it (``sqrt(sum |e_i|^2 / (2 n))``;
-        multiply by f for pixels).
+        ``(t_a, e_a, t_b, e_b)``: each branch's target centre in the camera
+        frame (3,) [m] and RMS reprojection error (normalised units). The
+        pipeline keeps the branch of the smaller error; when the two errors
+        are close (a fabricated pattern seen nearly face-on) centroid noise
+        decides, and the kept position jumps by the branches' separation.
     """
     img = jnp.asarray(img)
     dtype = jnp.result_type(img, jnp.float32)
@@ -798,6 +803,31 @@ def planar_pose(img):
     ra, rb = _ippe_rotations(jac, h[:2, 2])
     ta, ea = solve(ra)
     tb, eb = solve(rb)
+    return ta, ea, tb, eb
+
+
+def planar_pose(img):
+    """The pipeline's planar pose of the nominal dot pattern from normalised image points.
+
+    A pure-JAX transcription of the estimator :mod:`asal_batch.sensing.pipeline`
+    calls (``cv2.solvePnPGeneric`` with ``SOLVEPNP_IPPE``): the model is
+    centred on its dot centroid, the homography estimated (:func:`_homography`),
+    both IPPE rotations read off it, each given its least-squares translation,
+    and the pose of the smaller reprojection error kept. Fed the exact images
+    of a fabricated target's dots it returns what the pipeline would report
+    from perfect centroids, so fabrication errors become pose errors the way
+    the real estimator turns them, without a rendered image.
+
+    Args:
+        img: (n_dots, 2) normalised image points of the dots, :data:`DOT_UV` order.
+
+    Returns:
+        ``(position, rms)``: the target centre (the model origin) in the camera
+        frame (3,) [m] and the RMS reprojection error of the kept pose in
+        normalised units, as OpenCV reports it (``sqrt(sum |e_i|^2 / (2 n))``;
+        multiply by f for pixels).
+    """
+    ta, ea, tb, eb = planar_pose_branches(img)
     first = ea <= eb
     return jnp.where(first, ta, tb), jnp.where(first, ea, eb)
 
@@ -813,8 +843,11 @@ def dot_sigma(params: NoiseModelParams, log_e, log_size):
     Returns:
         ``dot_sigma_px * E^a * (s / s_ref)^b``.
     """
-    return params.dot_sigma_px * jnp.exp(params.dot_sigma_exposure_exponent * log_e
+    core = params.dot_sigma_px * jnp.exp(params.dot_sigma_exposure_exponent * log_e
                                          + params.dot_sigma_scale_exponent * log_size)
+    # Saturated dots: the centroid comes from the clipped plateau's edge.
+    sat = jax.nn.sigmoid((log_e - jnp.log(params.dot_saturation_exposure)) / DOT_SATURATION_WIDTH)
+    return jnp.sqrt(core**2 + sat * params.dot_saturated_sigma_px**2)
 
 
 def dot_pose_sensitivity(img):
@@ -849,7 +882,8 @@ def dot_level_position(params: NoiseModelParams, key, centre_c, u_c, v_c, dot_of
 
     Returns:
         ``(position, sigma, fit_ok)``: the estimate (3,) [m], the std its
-        centroid noise gives per camera axis (3,) [m], and whether the
+        centroid noise gives per camera axis (3,) [m] (outliers, drawn with
+        ``outlier_prob`` and scaled by ``outlier_scale``, excluded), and whether the
         pipeline would keep the fit (its reprojection error drawn against
         ``fab_fit_limit_px``).
     """
@@ -857,7 +891,9 @@ def dot_level_position(params: NoiseModelParams, key, centre_c, u_c, v_c, dot_of
     dtype = img.dtype
     sig = dot_sigma(params, log_e, log_image_scale(centre_c, f_px)) / f_px
     eps = jax.random.normal(jax.random.fold_in(key, _DOT_NOISE_STREAM), img.shape, dtype)
-    position, rms = planar_pose(img + sig * eps)
+    # Heavy tail: some images' centroids are much worse (saturated or dim dots).
+    outlier = jax.random.uniform(jax.random.fold_in(key, _DOT_OUTLIER_STREAM), dtype=dtype) < params.outlier_prob
+    position, rms = planar_pose(img + jnp.where(outlier, params.outlier_scale, 1.0) * sig * eps)
     sigma = sig * dot_pose_sensitivity(img)
     p_fit = fit_probability_px(params, rms * f_px)
     fit_ok = jax.random.uniform(jax.random.fold_in(key, _DOT_FIT_STREAM), dtype=dtype) < p_fit

@@ -1,0 +1,150 @@
+"""Tests of the dot-level camera model (``NoiseModelParams.dot_model = 1``).
+
+The dot-level model projects each fabricated dot through the true camera pose
+and solves the planar pose the way the OpenCV pipeline does
+(``noise.planar_pose``, IPPE in JAX). Checked here: the JAX estimator against
+``cv2.solvePnPGeneric`` itself, the noise it draws against the spread it
+reports, the bias of a fabricated target, and that ``dot_model = 0`` leaves the
+target-level model's draws untouched. Each stochastic test states its seed and
+tolerance.
+"""
+
+from __future__ import annotations
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from asal_batch import constants as C
+from asal_batch.sensing import camera as cam
+from asal_batch.sensing import noise as N
+from asal_batch.sensing import pipeline as P
+
+INCH = C.INCH
+EYE = jnp.eye(3)
+ORIGIN = jnp.zeros(3)
+
+
+def _rot(rx, ry, rz):
+    cx, sx, cy, sy, cz, sz = np.cos(rx), np.sin(rx), np.cos(ry), np.sin(ry), np.cos(rz), np.sin(rz)
+    return (np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]]) @ np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+            @ np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]]))
+
+
+def random_views(n: int, seed: int):
+    """Targets 5.75-12 in away, up to 1 in off axis, tilted up to 15 deg, dots off by 0.03 in."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        r = _rot(*np.radians(rng.uniform(-15, 15, 3)))
+        # Face the camera: u ~ +x, v ~ -y, normal ~ -z, then tilt.
+        base = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]]).T
+        frame = r @ base
+        p = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(5.75, 12.0)]) * INCH
+        dots = rng.normal(0.0, 0.03 * INCH, (len(C.TARGET_DOTS_IN), 2))
+        mask = rng.normal(0.0, 0.03 * INCH, 2)
+        out.append((p, frame[:, 0], frame[:, 1], frame[:, 2], dots, mask))
+    return out
+
+
+_pose = jax.jit(lambda p, u, v, d, m: N.planar_pose(N.dot_image_points(p, u, v, d, m)))
+
+
+def test_planar_pose_matches_opencv_ippe():
+    """The JAX IPPE gives cv2's position within 2e-4 in and its reprojection error within 1e-3 px."""
+    k = P.camera_matrix("12mm")
+    f = float(k[0, 0])
+    for p, u, v, _n, dots, mask in random_views(40, seed=3):
+        uv = N.DOT_UV + dots + mask
+        world = p + uv[:, 0:1] * u + uv[:, 1:2] * v
+        px = world[:, :2] / world[:, 2:3] * f + k[:2, 2]
+        _, _, tvecs, errs = cv2.solvePnPGeneric(P.OBJECT_POINTS, px, k, None, flags=cv2.SOLVEPNP_IPPE)
+        t_cv = np.ravel(tvecs[0])
+        t_jx, rms = _pose(jnp.asarray(p, jnp.float32), jnp.asarray(u, jnp.float32), jnp.asarray(v, jnp.float32),
+                          jnp.asarray(dots, jnp.float32), jnp.asarray(mask, jnp.float32))
+        assert np.max(np.abs(np.asarray(t_jx) - t_cv)) / INCH < 2e-4
+        assert abs(float(rms) * f - float(np.ravel(errs)[0])) < 1e-3
+
+
+def test_perfect_target_solves_to_the_truth():
+    """Exact images of a perfect target give the true centre (1e-5 in) and ~0 reprojection error."""
+    for p, u, v, _n, _d, _m in random_views(10, seed=4):
+        t, rms = _pose(jnp.asarray(p, jnp.float32), jnp.asarray(u, jnp.float32), jnp.asarray(v, jnp.float32),
+                       None, None)
+        assert np.max(np.abs(np.asarray(t) - p)) / INCH < 1e-5
+        assert float(rms) * C.focal_px("12mm") < 1e-3
+
+
+DOT_PARAMS = N.NoiseModelParams(dot_model=1.0, dot_sigma_px=0.3, fab_fit_limit_px=1.5, fab_fit_width=0.05)
+_observe_keys = jax.jit(jax.vmap(
+    lambda params, key, target, dots, mask: N.observe(params, key, ORIGIN, EYE, target,
+                                                      N.variable_intensity(target.centre[2]),
+                                                      cam.intrinsics("12mm"), dot_offsets=dots, mask_shift=mask),
+    in_axes=(None, 0, None, None, None)))
+
+
+def _target(p, u, v, n):
+    return N.TargetView(*(jnp.asarray(x, jnp.float32) for x in (p, u, v, n)))
+
+
+def test_dot_model_spread_matches_its_reported_sigma():
+    """4,000 draws (seed 0): per-axis std within 8 % of position_sigma, mean within 0.005 in.
+
+    The mean is not exactly zero: with noisy centroids IPPE sometimes keeps the
+    mirror branch, whose centre sits a little off (the pipeline does the same);
+    at 0.3 px of centroid noise that is about 0.002 in, a tenth of the 0.02 in
+    the validation allows.
+    """
+    p, u, v, n, _d, _m = random_views(1, seed=5)[0]
+    keys = jax.random.split(jax.random.PRNGKey(0), 4000)
+    zeros = jnp.zeros((len(C.TARGET_DOTS_IN), 2), jnp.float32)
+    obs = _observe_keys(DOT_PARAMS, keys, _target(p, u, v, n), zeros, jnp.zeros(2, jnp.float32))
+    det = np.asarray(obs.detected)
+    assert det.mean() > 0.99
+    err = np.asarray(obs.position - obs.true_position)[det]
+    sd_model = np.asarray(obs.position_sigma)[det].mean(axis=0)
+    sd = err.std(axis=0)
+    assert np.all(np.abs(sd / sd_model - 1.0) < 0.08), (sd, sd_model)
+    assert np.all(np.abs(err.mean(axis=0)) / INCH < 0.005)
+
+
+def test_dot_model_carries_the_fabrication_bias():
+    """The mean estimate of a fabricated target is the planar pose of its exact dot images (seed 1, 0.002 in)."""
+    p, u, v, n, dots, mask = random_views(1, seed=6)[0]
+    dots = jnp.asarray(dots / 3.0, jnp.float32)  # 0.01 in per dot: the fit is kept
+    mask = jnp.asarray(mask, jnp.float32)
+    keys = jax.random.split(jax.random.PRNGKey(1), 4000)
+    obs = _observe_keys(DOT_PARAMS, keys, _target(p, u, v, n), dots, mask)
+    det = np.asarray(obs.detected)
+    est = np.asarray(obs.position)[det]
+    exact, _ = _pose(*(jnp.asarray(x, jnp.float32) for x in (p, u, v)), dots, mask)
+    bias = np.asarray(exact) - p
+    assert np.max(np.abs(bias)) / INCH > 0.01  # the fabrication moves the estimate
+    # Within 0.002 in (the branch-choice bias of the noisy solve, see above).
+    assert np.all(np.abs(est.mean(axis=0) - np.asarray(exact)) / INCH < 0.002)
+
+
+def test_badly_fabricated_target_is_rejected():
+    """Dots 0.1 in off give a reprojection error far above 1.5 px: the fit is rejected (seed 2)."""
+    p, u, v, n, dots, mask = random_views(1, seed=7)[0]
+    keys = jax.random.split(jax.random.PRNGKey(2), 200)
+    obs = _observe_keys(DOT_PARAMS, keys, _target(p, u, v, n), jnp.asarray(dots * 10 / 3, jnp.float32),
+                        jnp.asarray(mask, jnp.float32))
+    assert float(np.mean(np.asarray(obs.detected))) < 0.05
+
+
+@pytest.mark.parametrize("with_dots", [False, True])
+def test_dot_model_off_leaves_the_target_level_model_unchanged(with_dots):
+    """dot_model = 0: passing dot offsets changes nothing in the observation."""
+    p, u, v, n, dots, mask = random_views(1, seed=8)[0]
+    params = N.NoiseModelParams()
+    key = jax.random.PRNGKey(3)
+    tgt = _target(p, u, v, n)
+    intr = cam.intrinsics("12mm")
+    ref = N.observe(params, key, ORIGIN, EYE, tgt, 1.0, intr)
+    kw = {"dot_offsets": jnp.asarray(dots, jnp.float32), "mask_shift": jnp.asarray(mask, jnp.float32)} if with_dots else {}
+    got = N.observe(params, key, ORIGIN, EYE, tgt, 1.0, intr, **kw)
+    for a, b in zip(ref, got):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
