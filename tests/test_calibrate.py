@@ -97,7 +97,11 @@ def test_moments_match_the_sensor():
     err = np.asarray(obs.position - obs.true_position)[det]
     batch = K.ImageBatch(p=tgt.centre[None], u=tgt.u[None], v=tgt.v[None], n=tgt.normal[None],
                          intensity=jnp.ones(1), intr=jax.tree.map(lambda x: jnp.asarray([x], jnp.float32), intr),
-                         fab_bias=fb[None], fab_shape=fs[None], shadow_scale=jnp.zeros(1),
+                         fab_bias=fb[None], fab_shape=fs[None],
+                         # Dot-level geometry: unused by the target-level model (dot_model = 0).
+                         dot_position=tgt.centre[None], dot_gain=jnp.zeros((1, 3)), dot_rms=jnp.zeros(1),
+                         dot_alt=tgt.centre[None], dot_gap=jnp.ones(1), dot_gap_gain=jnp.zeros(1),
+                         shadow_scale=jnp.zeros(1),
                          detected=jnp.ones(1), err=jnp.zeros((1, 3)))
     mo = K.image_moments(params, batch)
     sd = np.asarray(mo.sigma[0])
