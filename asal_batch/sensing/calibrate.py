@@ -732,6 +732,8 @@ def calibrate(table, out_json: str | os.PathLike | None = None, start: N.NoiseMo
     if names is None:
         names, reasons = identifiable_parameters(table)
     start = N.NoiseModelParams() if start is None else start
+    reasons["dot_model"] = ("set: the dot-level model is calibrated" if dot_model
+                            else "set: the target-level model is calibrated")
     if dot_model:
         start = start.replace(dot_model=1.0)
         if float(start.fab_fit_limit_px) >= 1e3:
