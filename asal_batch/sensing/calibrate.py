@@ -46,6 +46,15 @@ exactly those of :func:`~asal_batch.sensing.noise.observe`:
   f_i / |p_i|`` the image scale),
   ``p_fit`` of :func:`~asal_batch.sensing.noise.fit_probability`.
 
+Dot-level model (``dot_model = 1``): the mean is the planar pose
+(:func:`~asal_batch.sensing.noise.planar_pose`) of the exact images of the
+fabricated dots plus the shadow, the per-axis std the centroid noise
+(:func:`~asal_batch.sensing.noise.dot_sigma`) times the pose's sensitivity to
+it, ``p_fit`` is taken on the pose's reprojection error, and the position term
+is a two-component mixture: with probability ``Phi(-gap / (s |grad gap|))``
+(``gap`` the two IPPE branches' reprojection-error difference) the other
+branch's centre is the mean.
+
 With ``y_i = 1`` when the pipeline reported a pose for the own target (a
 wrong target, a bled or under-lit pattern, a rejected fit all give 0)::
 
@@ -433,22 +442,25 @@ def negative_log_likelihood(params: N.NoiseModelParams, batch: ImageBatch, use_s
     y = batch.detected
     p = jnp.clip(mo.p_detect, P_CLIP, 1.0 - P_CLIP)
     nll_det = -(y * jnp.log(p) + (1.0 - y) * jnp.log1p(-p))
-    z = (batch.err - mo.mean) / mo.sigma
-    log_n = -0.5 * z**2 - jnp.log(mo.sigma) - 0.5 * math.log(2.0 * math.pi)
+
+    def log_density(mean):
+        """Per-axis log density of the errors about ``mean`` (with the outlier mixture if on)."""
+        z = (batch.err - mean) / mo.sigma
+        log_n = -0.5 * z**2 - jnp.log(mo.sigma) - 0.5 * math.log(2.0 * math.pi)
+        if mixture:
+            k = params.outlier_scale
+            log_out = -0.5 * (z / k) ** 2 - jnp.log(mo.sigma * k) - 0.5 * math.log(2.0 * math.pi)
+            pi = jnp.clip(params.outlier_prob, P_CLIP, 1.0 - P_CLIP)
+            log_n = jnp.logaddexp(jnp.log1p(-pi) + log_n, jnp.log(pi) + log_out)
+        return jnp.sum(log_n, axis=-1)
+
     # Dot-level model: the pipeline may keep the other IPPE branch (the three
-    # axes jump together), a per-image two-component mixture.
-    z_alt = (batch.err - mo.mean_alt) / mo.sigma
-    log_alt = -0.5 * z_alt**2 - jnp.log(mo.sigma) - 0.5 * math.log(2.0 * math.pi)
+    # axes jump together), a per-image two-component mixture over the joint density.
+    log_main = log_density(mo.mean)
     q = jnp.clip(mo.p_alt, 0.0, 1.0 - P_CLIP)
-    joint = jnp.logaddexp(jnp.log1p(-q) + jnp.sum(log_n, axis=-1),
-                          jnp.log(jnp.maximum(q, P_CLIP * P_CLIP)) + jnp.sum(log_alt, axis=-1))
-    joint = jnp.where(mo.p_alt > 0.0, joint, jnp.sum(log_n, axis=-1))
-    if mixture:
-        k = params.outlier_scale
-        log_out = -0.5 * (z / k) ** 2 - jnp.log(mo.sigma * k) - 0.5 * math.log(2.0 * math.pi)
-        pi = jnp.clip(params.outlier_prob, P_CLIP, 1.0 - P_CLIP)
-        log_n = jnp.logaddexp(jnp.log1p(-pi) + log_n, jnp.log(pi) + log_out)
-        joint = jnp.sum(log_n, axis=-1)
+    joint = jnp.logaddexp(jnp.log1p(-q) + log_main,
+                          jnp.log(jnp.maximum(q, P_CLIP * P_CLIP)) + log_density(mo.mean_alt))
+    joint = jnp.where(mo.p_alt > 0.0, joint, log_main)
     nll_pos = -joint * y
     return jnp.mean(nll_det + nll_pos)
 
