@@ -114,6 +114,21 @@ IMAGE_HEIGHT_PX = 480
 LIGHTS_PER_HOUSING = 5
 #: Radius of the ring of lights around the lens [in]. choice.
 LIGHT_RING_RADIUS_IN = 0.6
+#: Light intensity (MuJoCo diffuse) of one housing light at intensity 1.0, the
+#: fixed level that suits 12 in (paper §7). choice, tuned for visible targets.
+LIGHT_DIFFUSE_AT_UNIT_INTENSITY = 0.2
+#: Spotlight cone half-angle [deg] and exponent of each housing light (it points
+#: along the camera axis). choice: covers the 12 mm field.
+LIGHT_CUTOFF_DEG = 35.0
+LIGHT_EXPONENT = 2.0
+#: Distance attenuation of a housing light, 1 / (a0 + a1 d + a2 d^2), d in m.
+#: choice: close to the inverse square beyond a few inches, finite at the lamp.
+LIGHT_ATTENUATION = (0.05, 0.0, 8.0)
+#: Room light of the laboratory, seen from the camera (the render's headlight),
+#: diffuse and ambient: it does not change with the housing lights. choice:
+#: dim, about 5 % of the housing lights at 12 in.
+ROOM_LIGHT_DIFFUSE = 0.05
+ROOM_LIGHT_AMBIENT = 0.02
 
 # ---------------------------------------------------------------------------
 # Vision target (paper §1.2, fig. 10, fig. 23; the pattern is our design)

@@ -50,12 +50,11 @@ PIVOT_DAMPING_RATIO = 0.5
 #: Stiffness used for a pivot direction the frame model finds (numerically) rigid
 #: [N m/rad]. choice.
 PIVOT_RIGID_STIFFNESS = 1.0e6
-#: Light intensity (MuJoCo diffuse) of one housing light at intensity 1.0, the
-#: fixed level that suits 12 in (paper §7). choice, tuned for visible targets.
-LIGHT_DIFFUSE_AT_UNIT_INTENSITY = 0.2
-#: Spotlight cone half-angle [deg] and exponent. choice: covers the 12 mm field.
-LIGHT_CUTOFF_DEG = 35.0
-LIGHT_EXPONENT = 2.0
+#: Housing lights (defined in :mod:`asal_batch.constants`, where the camera
+#: model's exposure reads them too).
+LIGHT_DIFFUSE_AT_UNIT_INTENSITY = C.LIGHT_DIFFUSE_AT_UNIT_INTENSITY
+LIGHT_CUTOFF_DEG = C.LIGHT_CUTOFF_DEG
+LIGHT_EXPONENT = C.LIGHT_EXPONENT
 #: MuJoCo physics options for the install scene. choice: implicit integration lets
 #: the stiff wrist and pivot springs run at 2 ms; few solver iterations (no
 #: persistent contacts but the finger pairs).
@@ -280,8 +279,8 @@ def build_install_scene(plan: AssemblyPlan, number: int, *, gravity_scale: float
         "timestep": f"{TIMESTEP}", "gravity": _fmt(g_local), "integrator": "implicitfast",
         "iterations": str(SOLVER_ITERATIONS), "ls_iterations": "8", "cone": "pyramidal"})
     visual = ET.SubElement(root, "visual")
-    ET.SubElement(visual, "headlight", {"ambient": "0.02 0.02 0.02", "diffuse": "0.05 0.05 0.05",
-                                        "specular": "0 0 0"})
+    ET.SubElement(visual, "headlight", {"ambient": _fmt([C.ROOM_LIGHT_AMBIENT] * 3),
+                                        "diffuse": _fmt([C.ROOM_LIGHT_DIFFUSE] * 3), "specular": "0 0 0"})
     ET.SubElement(visual, "quality", {"shadowsize": "2048"})
     ET.SubElement(visual, "global", {"offwidth": str(C.IMAGE_WIDTH_PX), "offheight": str(C.IMAGE_HEIGHT_PX)})
     default = ET.SubElement(root, "default")
@@ -381,7 +380,7 @@ def build_install_scene(plan: AssemblyPlan, number: int, *, gravity_scale: float
                 "name": f"light_{side}{k}", "pos": _fmt(cp + off), "dir": "1 0 0", "mode": "fixed",
                 "diffuse": _fmt([dif] * 3), "specular": _fmt([0.1 * dif] * 3), "ambient": "0 0 0",
                 "cutoff": f"{LIGHT_CUTOFF_DEG}", "exponent": f"{LIGHT_EXPONENT}",
-                "castshadow": "true", "attenuation": "0.05 0 8"})
+                "castshadow": "true", "attenuation": _fmt(C.LIGHT_ATTENUATION)})
     if ins.new_node is not None:
         # Single install: the strut arrives with its free-end node pre-attached (paper §2);
         # it rides on the end-effector at the end opposite the captured receptacle.

@@ -590,8 +590,8 @@ def add_predictions(images, params_by_label: dict):
         out[f"model_{label}_p_det"] = np.asarray(mo.p_detect, float)
         # Over both IPPE branches (dot-level model), and with the outlier mixture.
         mean = np.asarray(mo.mixture_mean(), float) / C.INCH
-        pi, k = float(params.outlier_prob), float(params.outlier_scale)
-        sd = np.asarray(mo.mixture_sigma(), float) / C.INCH * math.sqrt(1.0 - pi + pi * k * k)
+        pi, k = np.asarray(mo.p_outlier, float)[:, None], float(params.outlier_scale)
+        sd = np.asarray(mo.mixture_sigma(), float) / C.INCH * np.sqrt(1.0 - pi + pi * k * k)
         for j, ax in enumerate(AXES):
             out[f"model_{label}_mean_{ax}_in"] = mean[:, j]
             out[f"model_{label}_sd_{ax}_in"] = sd[:, j]
@@ -916,8 +916,11 @@ def _calibration_md(res, acc_cal, acc_def, acc_fit, images, res_ns, acc_ns) -> s
             ("`noise_params.json` is the dot-level model (`dot_model = 1`): every batch episode projects its "
              "drawn per-dot offsets and mask shift through the true camera pose and solves the pipeline's "
              "planar pose (`noise.planar_pose`, IPPE in JAX), so fabrication reaches the estimate through the "
-             "estimator itself; only the centroid noise, the lighting thresholds and the fit-rejection limit "
-             "are fitted."),
+             "estimator itself. Each dot is lit by the housing lamps and the room light (`exposure_model = "
+             "1`): the dimmest dot decides whether the target is lit, the closest pair whether it bleeds. "
+             "Fitted: the centroid noise (with its saturated part, stronger along the CCD columns), the "
+             "apparent plane of the dots, the outlier rates, the lighting thresholds and the fit-rejection "
+             "limit."),
             "",
             "Calibrated parameters on the fit cells (in-sample):", "", _summary_md(acceptance_summary(acc_fit)), "",
             _acceptance_md(acc_cal, "Held-out cells, calibrated parameters"), "",

@@ -99,7 +99,7 @@ def test_moments_match_the_sensor():
                          intensity=jnp.ones(1), intr=jax.tree.map(lambda x: jnp.asarray([x], jnp.float32), intr),
                          fab_bias=fb[None], fab_shape=fs[None],
                          # Dot-level geometry: unused by the target-level model (dot_model = 0).
-                         dot_position=tgt.centre[None], dot_gain=jnp.zeros((1, 3)), dot_rms=jnp.zeros(1),
+                         dot_position=tgt.centre[None], dot_gain=jnp.zeros((1, 3, 2)), dot_rms=jnp.zeros(1),
                          dot_alt=tgt.centre[None], dot_gap=jnp.ones(1), dot_gap_gain=jnp.zeros(1),
                          shadow_scale=jnp.zeros(1),
                          detected=jnp.ones(1), err=jnp.zeros((1, 3)))
@@ -191,3 +191,30 @@ def test_tiny_rendered_grid_calibrates_and_reports(tmp_path, plan):
     assert "images/s" in (tmp_path / "performance.md").read_text()
     assert "Acceptance" in (tmp_path / "calibration.md").read_text()
     assert "Matched episodes" in (tmp_path / "report.md").read_text()
+
+
+#: A dot-level model to recover: centroid noise, an apparent dot plane
+#: 0.3 mm back, 5 % outliers (small enough that the pipeline limit rejects
+#: none of them), housing-light exposure.
+TRUE_DOT = N.NoiseModelParams(dot_model=1.0, exposure_model=1.0, dot_sigma_px=0.06, dot_plane_offset_m=3e-4,
+                              outlier_prob=0.05, fab_fit_limit_px=1.5, fab_fit_width=0.05, exposure_bleed=1.8,
+                              exposure_bleed_width=0.05, exposure_min=0.2)
+DOT_TOLERANCES = {
+    "dot_sigma_px": ("rel", 0.10),
+    "dot_plane_offset_m": ("abs", 6e-5),
+    "outlier_prob": ("abs", 0.015),
+    "exposure_bleed": ("rel", 0.10),
+}
+
+
+def test_dot_level_calibration_recovers_known_parameters():
+    """720 images drawn from TRUE_DOT (seed 11): the dot-level fit recovers its parameters within DOT_TOLERANCES."""
+    table = K.synthetic_table(TRUE_DOT, [12.0, 9.0, 7.0, 5.75], [0.3, 1.0, 2.5], [0.0, 0.01], 30, seed=11)
+    start = N.NoiseModelParams(fab_fit_limit_px=1.5, fab_fit_width=0.05, exposure_bleed_width=0.05,
+                               exposure_min=0.2)
+    res = K.calibrate(table, start=start, names=list(DOT_TOLERANCES), steps=800, dot_model=True)
+    assert res.params.dot_model == 1.0 and res.params.exposure_model == 1.0
+    for name, (kind, tol) in DOT_TOLERANCES.items():
+        want, got = getattr(TRUE_DOT, name), getattr(res.params, name)
+        err = abs(got - want) / want if kind == "rel" else abs(got - want)
+        assert err <= tol, f"{name}: fitted {got:.4g}, true {want:.4g} ({kind} error {err:.3g} > {tol})"

@@ -11,6 +11,8 @@ tolerance.
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import jax
 import jax.numpy as jnp
@@ -148,3 +150,126 @@ def test_dot_model_off_leaves_the_target_level_model_unchanged(with_dots):
     got = N.observe(params, key, ORIGIN, EYE, tgt, 1.0, intr, **kw)
     for a, b in zip(ref, got):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+# ---------------------------------------------------------------------------
+# Housing-light exposure, apparent dot plane, saturated outliers
+# ---------------------------------------------------------------------------
+def _facing(p, tilt_x_deg=0.0):
+    """A target at p (camera frame) facing the camera, turned about the camera x axis."""
+    r = _rot(np.radians(tilt_x_deg), 0.0, 0.0)
+    u, v = r @ np.array([1.0, 0, 0]), r @ np.array([0, -1.0, 0])
+    return [jnp.asarray(x, jnp.float32) for x in (p, u, v)]
+
+
+def test_exposure_model_off_is_the_centre_law():
+    """exposure_model = 0: every exposure term is log_exposure of the centre."""
+    params = N.NoiseModelParams()
+    p, u, v = _facing(np.array([0.02, -0.01, 0.25]), 10.0)
+    ex = N.exposure_terms(params, p, u, v, 0.7)
+    ref = float(N.log_exposure(params, p, 0.7))
+    for x in ex:
+        assert float(x) == pytest.approx(ref, abs=1e-7)
+
+
+def test_housing_light_exposure():
+    """exposure_model = 1: E = 1 at the VAP on axis; falls off with range; uneven off axis; room light fixed."""
+    params = N.NoiseModelParams(exposure_model=1.0)
+    on_axis = N.exposure_terms(params, *_facing(np.array([0.0, 0.0, 12.0 * INCH])), 1.0)
+    assert float(on_axis.centre) == pytest.approx(0.0, abs=1e-5)
+    near = N.exposure_terms(params, *_facing(np.array([0.0, 0.0, 7.5 * INCH])), 1.0)
+    # Brighter at 7.5 in, but less than the inverse square (the lamps' own
+    # attenuation and spread, the fixed room light).
+    assert 0.5 * math.log((12 / 7.5) ** 2) < float(near.centre) < math.log((12 / 7.5) ** 2)
+    # 1.5 in off axis and turned 20 deg: the dots are lit unevenly.
+    off = N.exposure_terms(params, *_facing(np.array([0.0, 1.5 * INCH, 9.0 * INCH]), 20.0), 1.0)
+    assert float(off.lit) < float(off.bleed) <= float(off.peak)
+    assert float(off.peak) - float(off.lit) > 0.02
+    # Twice the housing light: less than twice the exposure (the room light does not scale).
+    dbl = N.exposure_terms(params, *_facing(np.array([0.0, 0.0, 12.0 * INCH])), 2.0)
+    assert 0.9 * math.log(2.0) < float(dbl.centre) < math.log(2.0)
+
+
+def test_exposure_matches_the_rendered_lights(plan):
+    """The model's per-dot exposures are the render's dot radiance (install 5, both sides, 12 and 7.5 in).
+
+    Rendered radiance of each dot (mean over the inner 60 % of its image disc,
+    lights at intensity 1) over the model's exposure is the radiance of the
+    model's reference (exposure 1) within 3 % for every dot; the centre law
+    (``exposure_model`` = 0) misses by up to 20 % here.
+    """
+    from asal_batch.validate import InstallShooter
+
+    ref = float(N._dot_radiance(jnp.array([0.0, 0.0, N.LIGHT_REF_RANGE]), jnp.array([0.0, 0.0, -1.0]), 1.0))
+    f = C.focal_px("12mm")
+    yy, xx = np.mgrid[0:C.IMAGE_HEIGHT_PX, 0:C.IMAGE_WIDTH_PX]
+    ratios = []
+    with InstallShooter(plan, 5, "12mm") as sh:
+        sh.set_intensity(1.0)
+        for range_in in (12.0, 7.5):
+            sh.set_pose(sh.tool_pose(range_in))
+            for side in sh.sides:
+                rad = sh.radiance(side).mean(axis=2)
+                fr = sh.target_frame(side)
+                pos, rot = sh.camera(side)
+                p_c, u_c, v_c = (fr["centre"] - pos) @ rot, fr["u"] @ rot, fr["v"] @ rot
+                log_dots, _ = N.dot_log_exposures(jnp.asarray(p_c), jnp.asarray(u_c), jnp.asarray(v_c), 1.0)
+                for j, d in enumerate(sh.dots_camera(side)):
+                    x = f * d[0] / d[2] + (C.IMAGE_WIDTH_PX - 1) / 2
+                    y = f * d[1] / d[2] + (C.IMAGE_HEIGHT_PX - 1) / 2
+                    r_px = 0.5 * f * C.TARGET_DOT_DIAMETER_IN * INCH / d[2]
+                    disc = (xx - x) ** 2 + (yy - y) ** 2 < (0.6 * r_px) ** 2
+                    ratios.append(float(rad[disc].mean()) / math.exp(float(log_dots[j])))
+    ratios = np.array(ratios)
+    assert np.max(np.abs(ratios / ref - 1.0)) < 0.03, ratios / ref
+
+
+def test_apparent_dot_plane_moves_the_estimate_back():
+    """dot_plane_offset_m = 0.1 mm: the noise-free estimate of a facing target is 0.1 mm farther (1 %)."""
+    p, u, v = _facing(np.array([0.01, 0.005, 9.0 * INCH]))
+    base = N.NoiseModelParams(dot_model=1.0, dot_sigma_px=1e-6)
+    key = jax.random.PRNGKey(0)
+    a, _, _ = N.dot_level_position(base, key, p, u, v, None, None, 0.0, C.focal_px("12mm"))
+    b, _, _ = N.dot_level_position(base.replace(dot_plane_offset_m=1e-4), key, p, u, v, None, None, 0.0,
+                                   C.focal_px("12mm"))
+    step = np.asarray(b) - np.asarray(a)
+    assert np.linalg.norm(step) == pytest.approx(1e-4, rel=0.01)
+    assert step[2] > 0.99e-4
+
+
+def test_saturated_images_draw_outliers():
+    """dot_saturated_outlier_prob 0.4 at full saturation, outlier_scale 5: the error std grows by
+    sqrt(1 - 0.4 + 0.4 * 25) = 3.26 (4,000 draws, seed 4, within 10 %); unsaturated images are unchanged."""
+    p, u, v, n, _d, _m = random_views(1, seed=9)[0]
+    tgt = _target(p, u, v, n)
+    keys = jax.random.split(jax.random.PRNGKey(4), 4000)
+    zeros = jnp.zeros((len(C.TARGET_DOTS_IN), 2), jnp.float32)
+    base = DOT_PARAMS.replace(dot_sigma_px=0.05, outlier_scale=5.0, dot_saturation_width=0.02)
+    sd = {}
+    for name, params in (("off", base), ("sat", base.replace(dot_saturated_outlier_prob=0.4, dot_saturation_exposure=1e-3)),
+                         ("unsat", base.replace(dot_saturated_outlier_prob=0.4, dot_saturation_exposure=1e3))):
+        obs = _observe_keys(params, keys, tgt, zeros, jnp.zeros(2, jnp.float32))
+        det = np.asarray(obs.detected)
+        sd[name] = np.asarray(obs.position - obs.true_position)[det].std(axis=0)
+    assert np.all(np.abs(sd["sat"] / sd["off"] / math.sqrt(1 - 0.4 + 0.4 * 25) - 1.0) < 0.10), sd
+    np.testing.assert_allclose(sd["unsat"], sd["off"], rtol=1e-6)
+
+
+def test_saturated_noise_is_stronger_along_the_columns():
+    """dot_saturated_column_ratio 2: saturated centroid noise along image y is about twice that along x,
+    and the drawn errors follow the reported per-axis sigma (4,000 draws, seed 5, within 8 %)."""
+    params = DOT_PARAMS.replace(dot_sigma_px=0.01, dot_saturated_sigma_px=0.3, dot_saturation_exposure=1e-3,
+                                dot_saturation_width=0.02, dot_saturated_column_ratio=2.0)
+    sx, sy = np.asarray(N.dot_sigma(params, 0.0, 0.0))
+    assert sy / sx == pytest.approx(2.0, rel=0.01)
+    p, u, v, n, _d, _m = random_views(1, seed=10)[0]
+    keys = jax.random.split(jax.random.PRNGKey(5), 4000)
+    zeros = jnp.zeros((len(C.TARGET_DOTS_IN), 2), jnp.float32)
+    obs = _observe_keys(params, keys, _target(p, u, v, n), zeros, jnp.zeros(2, jnp.float32))
+    det = np.asarray(obs.detected)
+    err = np.asarray(obs.position - obs.true_position)[det]
+    sd_model = np.asarray(obs.position_sigma)[det].mean(axis=0)
+    assert np.all(np.abs(err.std(axis=0) / sd_model - 1.0) < 0.08), (err.std(axis=0), sd_model)
+    iso = np.asarray(_observe_keys(params.replace(dot_saturated_column_ratio=1.0), keys, _target(p, u, v, n),
+                                   zeros, jnp.zeros(2, jnp.float32)).position_sigma)[det].mean(axis=0)
+    assert np.all(sd_model > iso)

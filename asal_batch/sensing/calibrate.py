@@ -53,7 +53,14 @@ fabricated dots plus the shadow, the per-axis std the centroid noise
 it, ``p_fit`` is taken on the pose's reprojection error, and the position term
 is a two-component mixture: with probability ``Phi(-gap / (s |grad gap|))``
 (``gap`` the two IPPE branches' reprojection-error difference) the other
-branch's centre is the mean.
+branch's centre is the mean. The dots' apparent plane lies
+``dot_plane_offset_m`` behind them (the model is linear in that fraction of a
+millimetre: the planar pose's derivative with respect to it is precomputed),
+and the outlier probability of an image grows with the saturation of its
+brightest dot (``dot_saturated_outlier_prob``). With ``exposure_model = 1`` the
+exposures are each dot's lighting by the housing lamps
+(:func:`~asal_batch.sensing.noise.exposure_terms`): ``p_lit`` of the dimmest
+dot, ``p_bleed`` of the closest pair.
 
 With ``y_i = 1`` when the pipeline reported a pose for the own target (a
 wrong target, a bled or under-lit pattern, a rejected fit all give 0)::
@@ -62,7 +69,7 @@ wrong target, a bled or under-lit pattern, a rejected fit all give 0)::
                  - sum_{i: y_i = 1} sum_{k in x, y, z} log N_k(e_ik)
 
 with ``N_k`` the normal density of mean ``mu_ik`` and std ``sigma_ik``, or, when
-the outlier probability ``pi`` is fitted or nonzero, the mixture
+the outlier probability ``pi_i`` is fitted or nonzero, the mixture
 ``(1 - pi) N(mu, sigma^2) + pi N(mu, (outlier_scale sigma)^2)``. The three axes
 are treated as independent (per-axis Gaussian terms). Probabilities are
 clipped to [1e-6, 1 - 1e-6].
@@ -70,8 +77,9 @@ clipped to [1e-6, 1 - 1e-6].
 Fitting: Adam (optax) on the mean NLL per image, over the parameters the data
 identify (:func:`identifiable_parameters`; the others stay at their start
 values). Positive parameters are fitted as logs, the logistic widths as the
-log of their excess over :data:`WIDTH_FLOOR`, the range exponents as they
-are, the outlier probability as a logit. Parameters whose default switches a
+log of their excess over a floor (:func:`width_floor`), the range exponents as they
+are, the outlier probabilities as logits, a length of a fraction of a
+millimetre (``dot_plane_offset_m``) in millimetres. Parameters whose default switches a
 term off (a gain of 0, a rejection limit of 1e6 px) start from a value where
 the likelihood has a gradient (:data:`FIT_START`).
 """
@@ -135,6 +143,10 @@ TRANSFORMS = {
     "dot_sigma_scale_exponent": "real",
     "dot_saturated_sigma_px": "log",
     "dot_saturation_exposure": "log",
+    "dot_saturation_width": "width",
+    "dot_saturated_column_ratio": "log",
+    "dot_plane_offset_m": "mm",
+    "dot_saturated_outlier_prob": "logit",
 }
 #: Start values for parameters whose default switches their term off (a gain
 #: of 0 has no log, a limit of 1e6 px has no gradient). choice: round values
@@ -149,6 +161,7 @@ FIT_START = {
     "fab_residual_range_gain": 0.05,
     "fab_residual_range_quad_gain": 1.0,
     "outlier_prob": 0.01,
+    "dot_saturated_outlier_prob": 0.05,
     "shadow_gain": 0.005 * C.INCH,
 }
 #: Smallest logistic width a fit may reach (in log exposure or log residual).
@@ -157,6 +170,17 @@ FIT_START = {
 #: the cells it saw); 5 % is about the exposure scatter a cell's pose
 #: perturbations give.
 WIDTH_FLOOR = 0.05
+#: Widths with a floor of their own. choice: 0.02 for the bleeding and the
+#: saturation onsets of the housing-light exposure (``exposure_model`` = 1):
+#: those exposures are the lit dots' own, per image, so a cell's pose scatter
+#: is already in them, and the CCD blooms at a sharp charge level (fitted on
+#: the rendered grid: about 0.026).
+WIDTH_FLOORS = {"exposure_bleed_width": 0.02, "dot_saturation_width": 0.02}
+
+
+def width_floor(name: str) -> float:
+    """Smallest value a fitted logistic width may reach (:data:`WIDTH_FLOORS`, else :data:`WIDTH_FLOOR`)."""
+    return WIDTH_FLOORS.get(name, WIDTH_FLOOR)
 #: Clip of the detection probability inside the Bernoulli terms.
 P_CLIP = 1e-6
 
@@ -176,14 +200,19 @@ class ImageBatch(NamedTuple):
         dot_position: The planar pose's position from the exact images of
             the fabricated dots (:func:`~asal_batch.sensing.noise.planar_pose`)
             (n, 3) [m] (camera frame), for the dot-level model.
-        dot_gain: Its per-axis sensitivity to centroid noise
-            (:func:`~asal_batch.sensing.noise.dot_pose_sensitivity`) (n, 3).
+        dot_gain: Its sensitivity to centroid noise per camera axis and
+            image axis (:func:`~asal_batch.sensing.noise.dot_pose_sensitivity`)
+            (n, 3, 2).
         dot_rms: Its RMS reprojection error, normalised units (n,).
         dot_alt: The other IPPE branch's position (n, 3) [m].
         dot_gap: The branches' reprojection-error difference (n,), normalised.
         dot_gap_gain: Norm of that difference's gradient in the image points
             (n,): with centroid noise ``s`` (normalised) the pipeline keeps the
             other branch with probability ``Phi(-gap / (s * gain))``.
+        dot_offset_gain: Derivative of ``dot_position`` with respect to
+            ``dot_plane_offset_m`` (n, 3) (the offset is a fraction of a
+            millimetre: the model is linear in it).
+        dot_alt_offset_gain: The same for ``dot_alt`` (n, 3).
         shadow_scale: Shadow multiplier (n,).
         detected: 1.0 where the pipeline reported the own target (n,).
         err: Pipeline error ``est - p`` (n, 3) [m], 0 where not detected.
@@ -206,6 +235,8 @@ class ImageBatch(NamedTuple):
     shadow_scale: jnp.ndarray
     detected: jnp.ndarray
     err: jnp.ndarray
+    dot_offset_gain: jnp.ndarray | None = None
+    dot_alt_offset_gain: jnp.ndarray | None = None
 
 
 class Moments(NamedTuple):
@@ -219,6 +250,10 @@ class Moments(NamedTuple):
         p_lit: Lit probability (n,).
         p_bleed: Bleed probability (n,).
         p_fit: Fabrication fit-acceptance probability (n,).
+        mean_alt: Mean error if the pipeline keeps the other IPPE branch (n, 3) [m].
+        p_alt: Probability that it does (n,).
+        p_outlier: Probability that the image's errors are outliers (noise
+            times ``outlier_scale``) (n,).
     """
 
     mean: jnp.ndarray
@@ -230,6 +265,7 @@ class Moments(NamedTuple):
     p_fit: jnp.ndarray
     mean_alt: jnp.ndarray
     p_alt: jnp.ndarray
+    p_outlier: jnp.ndarray
 
     def mixture_mean(self):
         """Mean error over both IPPE branches (n, 3) [m]."""
@@ -303,7 +339,8 @@ def batch_from_table(df) -> ImageBatch:
     fab_bias, fab_shape = N.fabrication_terms(dots, mask)
     # The dot-level model's geometry does not depend on the parameters: solved
     # once here, not at every step of the fit.
-    dot_position, dot_gain, dot_rms, dot_alt, dot_gap, dot_gap_gain = _dot_geometry(p, u, v, dots, mask)
+    (dot_position, dot_gain, dot_rms, dot_alt, dot_gap, dot_gap_gain, dot_offset_gain,
+     dot_alt_offset_gain) = _dot_geometry(p, u, v, dots, mask)
     f_px = np.array([C.focal_px(str(lens)) for lens in df["lens"]], dtype=np.float32)
     w, h = float(C.IMAGE_WIDTH_PX), float(C.IMAGE_HEIGHT_PX)
     ones = np.ones(n_img, np.float32)
@@ -318,7 +355,9 @@ def batch_from_table(df) -> ImageBatch:
     return ImageBatch(
         p=p, u=u, v=v, n=nn, intensity=cols(["intensity"])[:, 0], intr=intr,
         fab_bias=fab_bias, fab_shape=fab_shape, dot_position=dot_position, dot_gain=dot_gain,
-        dot_rms=dot_rms, dot_alt=dot_alt, dot_gap=dot_gap, dot_gap_gain=dot_gap_gain, shadow_scale=jnp.asarray(shadow, jnp.float32),
+        dot_rms=dot_rms, dot_alt=dot_alt, dot_gap=dot_gap, dot_gap_gain=dot_gap_gain,
+        shadow_scale=jnp.asarray(shadow, jnp.float32), dot_offset_gain=dot_offset_gain,
+        dot_alt_offset_gain=dot_alt_offset_gain,
         detected=jnp.asarray(detected, jnp.float32), err=jnp.asarray(err, jnp.float32))
 
 
@@ -332,8 +371,18 @@ def _dot_geometry(p, u, v, dots, mask):
         first = ea <= eb
         gap_fn = lambda q: jnp.abs(jnp.subtract(*N.planar_pose_branches(q)[1::2]))  # noqa: E731
         grad = jax.grad(gap_fn)(img)
+
+        # Both branches' positions as the dots' apparent plane moves back
+        # (dot_plane_offset_m), differentiated at 0.
+        def branches(offset):
+            c = N.apparent_dot_centre(N.NoiseModelParams(dot_plane_offset_m=offset), p, u, v)
+            a, _, b, _ = N.planar_pose_branches(N.dot_image_points(c, u, v, d, m))
+            return a, b
+
+        _, (da, db) = jax.jvp(branches, (jnp.zeros((), p.dtype),), (jnp.ones((), p.dtype),))
         return (jnp.where(first, ta, tb), N.dot_pose_sensitivity(img), jnp.minimum(ea, eb),
-                jnp.where(first, tb, ta), jnp.abs(ea - eb), jnp.sqrt(jnp.sum(grad * grad)))
+                jnp.where(first, tb, ta), jnp.abs(ea - eb), jnp.sqrt(jnp.sum(grad * grad)),
+                jnp.where(first, da, db), jnp.where(first, db, da))
 
     return jax.vmap(one)(p, u, v, dots, mask)
 
@@ -342,13 +391,15 @@ def _dot_geometry(p, u, v, dots, mask):
 # The model's moments per image
 # ---------------------------------------------------------------------------
 def _one_image(params: N.NoiseModelParams, p, u, v, n, intensity, intr, fab_bias, fab_shape, dot_position,
-               dot_gain, dot_rms, dot_alt, dot_gap, dot_gap_gain, shadow_scale, use_shape: bool):
+               dot_gain, dot_rms, dot_alt, dot_gap, dot_gap_gain, shadow_scale, dot_offset_gain,
+               dot_alt_offset_gain, use_shape: bool):
     """Moments of one image (camera frame); mirrors ``noise.observe`` term by term."""
     dtype = p.dtype
     tiny = N._tiny(p)
     in_view, cos_view = N.visibility(params, p, u, v, n, intr)
-    log_e = N.log_exposure(params, p, intensity)
-    p_lit, p_bleed = N.detection_probabilities(params, log_e, N.log_image_scale(p, intr.f_px))
+    expo = N.exposure_terms(params, p, u, v, intensity)
+    log_e = expo.centre
+    p_lit, p_bleed = N.detection_probabilities(params, expo.lit, N.log_image_scale(p, intr.f_px), expo.bleed)
     # Biases. The camera sits at the origin of its own frame.
     fab_c = params.fab_gain * (fab_bias[0] * u + fab_bias[1] * v + fab_bias[2] * n)
     to_light = -p
@@ -385,18 +436,21 @@ def _one_image(params: N.NoiseModelParams, p, u, v, n, intensity, intr, fab_bias
     # dots, centroid noise through the estimator's sensitivity, rejection on
     # the reprojection error.
     use_dots = params.dot_model > 0.5
-    s_norm = N.dot_sigma(params, log_e, N.log_image_scale(p, intr.f_px)) / intr.f_px
-    sig_d = s_norm * dot_gain
+    s_norm = N.dot_sigma(params, log_e, N.log_image_scale(p, intr.f_px), expo.peak) / intr.f_px
+    sig_d = N.dot_position_sigma(s_norm, dot_gain)
     p_fit_d = N.fit_probability_px(params, dot_rms * intr.f_px)
     # The noise may make the other IPPE branch the smaller-error one.
-    p_alt = jax.scipy.stats.norm.cdf(-dot_gap / jnp.maximum(s_norm * dot_gap_gain, tiny))
-    mean_alt = jnp.where(use_dots, dot_alt + shadow_c - p, mean_err)
+    s_rms = jnp.sqrt(jnp.mean(s_norm**2))
+    p_alt = jax.scipy.stats.norm.cdf(-dot_gap / jnp.maximum(s_rms * dot_gap_gain, tiny))
+    offset = params.dot_plane_offset_m
+    mean_alt = jnp.where(use_dots, dot_alt + offset * dot_alt_offset_gain + shadow_c - p, mean_err)
     p_alt = jnp.where(use_dots, p_alt, 0.0)
-    mean_err = jnp.where(use_dots, dot_position + shadow_c - p, mean_err)
+    mean_err = jnp.where(use_dots, dot_position + offset * dot_offset_gain + shadow_c - p, mean_err)
+    p_out = jnp.where(use_dots, N.dot_outlier_probability(params, expo.peak), params.outlier_prob)
     sigma = jnp.where(use_dots, jnp.maximum(sig_d, tiny), sigma)
     p_fit = jnp.where(use_dots, p_fit_d, p_fit)
     p_det = in_view.astype(dtype) * p_lit * (1.0 - p_bleed) * p_fit
-    return mean_err, sigma, p_det, in_view, p_lit, p_bleed, p_fit, mean_alt, p_alt
+    return mean_err, sigma, p_det, in_view, p_lit, p_bleed, p_fit, mean_alt, p_alt, p_out
 
 
 @functools.partial(jax.jit, static_argnames=("use_shape",))
@@ -414,11 +468,19 @@ def image_moments(params: N.NoiseModelParams, batch: ImageBatch, use_shape: bool
         The :class:`Moments`.
     """
     one = functools.partial(_one_image, use_shape=use_shape)
-    out = jax.vmap(one, in_axes=(None,) + (0,) * 15)(
+    zeros = jnp.zeros_like(batch.dot_position)
+    off = zeros if batch.dot_offset_gain is None else batch.dot_offset_gain
+    off_alt = zeros if batch.dot_alt_offset_gain is None else batch.dot_alt_offset_gain
+    out = jax.vmap(one, in_axes=(None,) + (0,) * 17)(
         params, batch.p, batch.u, batch.v, batch.n, batch.intensity, batch.intr, batch.fab_bias,
         batch.fab_shape, batch.dot_position, batch.dot_gain, batch.dot_rms, batch.dot_alt, batch.dot_gap,
-        batch.dot_gap_gain, batch.shadow_scale)
+        batch.dot_gap_gain, batch.shadow_scale, off, off_alt)
     return Moments(*out)
+
+
+def uses_outliers(params: N.NoiseModelParams) -> bool:
+    """Whether a (concrete) parameter set switches the outlier mixture on."""
+    return float(params.outlier_prob) != 0.0 or float(params.dot_saturated_outlier_prob) != 0.0
 
 
 def negative_log_likelihood(params: N.NoiseModelParams, batch: ImageBatch, use_shape: bool = True,
@@ -430,14 +492,15 @@ def negative_log_likelihood(params: N.NoiseModelParams, batch: ImageBatch, use_s
         batch: The images.
         use_shape: Apply the fabrication shape terms.
         mixture: Use the outlier mixture for the position terms; None: when
-            ``params.outlier_prob`` is not exactly 0 (decided on the concrete
-            value, so pass it explicitly under a trace).
+            ``params.outlier_prob`` or ``params.dot_saturated_outlier_prob``
+            is not exactly 0 (decided on the concrete values, so pass it
+            explicitly under a trace).
 
     Returns:
         Scalar mean NLL.
     """
     if mixture is None:
-        mixture = float(params.outlier_prob) != 0.0
+        mixture = uses_outliers(params)
     mo = image_moments(params, batch, use_shape)
     y = batch.detected
     p = jnp.clip(mo.p_detect, P_CLIP, 1.0 - P_CLIP)
@@ -450,7 +513,7 @@ def negative_log_likelihood(params: N.NoiseModelParams, batch: ImageBatch, use_s
         if mixture:
             k = params.outlier_scale
             log_out = -0.5 * (z / k) ** 2 - jnp.log(mo.sigma * k) - 0.5 * math.log(2.0 * math.pi)
-            pi = jnp.clip(params.outlier_prob, P_CLIP, 1.0 - P_CLIP)
+            pi = jnp.clip(mo.p_outlier, P_CLIP, 1.0 - P_CLIP)[:, None]
             log_n = jnp.logaddexp(jnp.log1p(-pi) + log_n, jnp.log(pi) + log_out)
         return jnp.sum(log_n, axis=-1)
 
@@ -578,13 +641,20 @@ def identifiable_parameters(df, min_events: int = 3, min_width_events: int = 10)
            f"detected image scales span a ratio of {s_span:.2f}", f"image-scale ratio {s_span:.2f} < 1.3")
     sat = df["saturated"].to_numpy().astype(bool) if "saturated" in df.columns else np.zeros(len(df), bool)
     n_sat, n_uns = int(np.sum(det & sat)), int(np.sum(det & ~sat))
-    for nm in ("dot_saturated_sigma_px", "dot_saturation_exposure"):
+    for nm in ("dot_saturated_sigma_px", "dot_saturation_exposure", "dot_saturated_outlier_prob",
+               "dot_saturated_column_ratio"):
         decide(nm, n_sat >= 10 and n_uns >= 10, f"{n_sat} saturated and {n_uns} unsaturated poses",
                f"{n_sat} saturated, {n_uns} unsaturated poses (< 10)")
+    # The apparent dot plane shows as a bias that grows at close range.
+    decide("dot_plane_offset_m", n_ok >= 10 and ratio >= 1.3, f"depths span a ratio of {ratio:.2f}",
+           f"depth ratio {ratio:.2f} < 1.3 (or too few poses)")
+    decide("outlier_prob", n_ok >= 100, f"{n_ok} poses: partly hidden dots give a heavy tail",
+           f"only {n_ok} poses (< 100) for a heavy tail")
     reasons["shadow_gain"] = "kept: renders carry no shadow of a mask thickness"
     reasons["beam_exponent"] = "kept: pose perturbations too small to identify the off-axis falloff"
-    reasons["outlier_prob"] = "kept: not asked for (no heavy tail fitted)"
-    reasons["outlier_scale"] = "kept: not asked for"
+    reasons["outlier_scale"] = ("kept: a free scale chases the few worst images, and the spread "
+                                "criterion is a std that one huge outlier can double")
+    reasons["dot_saturation_width"] = "kept: the onset is set by the saturation exposure"
     return names, reasons
 
 
@@ -596,9 +666,12 @@ def _to_free(name: str, value: float) -> float:
     if kind == "log":
         return math.log(value)
     if kind == "width":
-        return math.log(max(value - WIDTH_FLOOR, 0.5 * WIDTH_FLOOR))
+        floor = width_floor(name)
+        return math.log(max(value - floor, 0.5 * floor))
     if kind == "logit":
         return math.log(value / (1.0 - value))
+    if kind == "mm":
+        return float(value) * 1e3
     return float(value)
 
 
@@ -607,9 +680,11 @@ def _from_free(name: str, x):
     if kind == "log":
         return jnp.exp(x)
     if kind == "width":
-        return WIDTH_FLOOR + jnp.exp(x)
+        return width_floor(name) + jnp.exp(x)
     if kind == "logit":
         return jax.nn.sigmoid(x)
+    if kind == "mm":
+        return x * 1e-3
     return x
 
 
@@ -651,7 +726,7 @@ def fit(batch: ImageBatch, start: N.NoiseModelParams | None = None, names: Seque
         if nm not in TRANSFORMS:
             raise ValueError(f"cannot fit {nm!r}; fittable: {sorted(TRANSFORMS)}")
     start = start_params(start, names)
-    mixture = ("outlier_prob" in names) or float(start.outlier_prob) != 0.0
+    mixture = bool({"outlier_prob", "dot_saturated_outlier_prob"} & set(names)) or uses_outliers(start)
     fixed = start.to_dict()
     n_img = int(batch.p.shape[0])
     n_det = int(np.sum(np.asarray(batch.detected)))
@@ -694,7 +769,11 @@ def fit(batch: ImageBatch, start: N.NoiseModelParams | None = None, names: Seque
 
 #: Parameters of the dot-level model only (``dot_model`` = 1).
 DOT_PARAMETERS = ("dot_sigma_px", "dot_sigma_exposure_exponent", "dot_sigma_scale_exponent",
-                  "dot_saturated_sigma_px", "dot_saturation_exposure")
+                  "dot_saturated_sigma_px", "dot_saturation_exposure", "dot_plane_offset_m",
+                  "dot_saturated_outlier_prob", "dot_saturated_column_ratio")
+#: Parameters the dot-level fit adds that a target-level fit keeps (the
+#: heavy tail of partly hidden dots, which the target-level model never fitted).
+DOT_TAIL_PARAMETERS = ("outlier_prob",)
 #: Parameters the dot-level model does not use (its estimator does their work).
 TARGET_LEVEL_PARAMETERS = ("pixel_sigma_px", "pixel_sigma_range_px", "pixel_sigma_exponent",
                            "pixel_sigma_range_exponent", "fab_gain", "fab_scale_gain", "fab_aniso_gain",
@@ -734,8 +813,10 @@ def calibrate(table, out_json: str | os.PathLike | None = None, start: N.NoiseMo
         dot_model: Fit the dot-level model (``dot_model`` = 1 in the result:
             the planar pose of the fabricated dots with centroid noise): its
             parameters (:data:`DOT_PARAMETERS`) replace the target-level ones
-            (:data:`TARGET_LEVEL_PARAMETERS`); the rejection limit starts at
-            the pipeline's 1.5 px.
+            (:data:`TARGET_LEVEL_PARAMETERS`), with the outlier probability
+            (:data:`DOT_TAIL_PARAMETERS`); the rejection limit starts at
+            the pipeline's 1.5 px, and the exposure is the housing lamps'
+            lighting of each dot (``exposure_model`` = 1).
 
     Returns:
         The :class:`CalibrationResult` (``params`` is the new parameter set).
@@ -747,7 +828,12 @@ def calibrate(table, out_json: str | os.PathLike | None = None, start: N.NoiseMo
     reasons["dot_model"] = ("set: the dot-level model is calibrated" if dot_model
                             else "set: the target-level model is calibrated")
     if dot_model:
-        start = start.replace(dot_model=1.0)
+        # The dot-level model lights each dot with the housing lamps (the
+        # bleeding of the closest pair, the dimmest dot's lighting).
+        start = start.replace(dot_model=1.0, exposure_model=1.0)
+        reasons["exposure_model"] = "set: each dot lit by the housing lamps and the room light"
+        reasons["beam_exponent"] = "kept: not used by the housing-light exposure"
+        names = [nm for nm in names if nm != "beam_exponent"]
         if float(start.fab_fit_limit_px) >= 1e3:
             start = start.replace(fab_fit_limit_px=DOT_FIT_LIMIT_START_PX)
         names = [nm for nm in names if nm not in TARGET_LEVEL_PARAMETERS]
@@ -756,9 +842,11 @@ def calibrate(table, out_json: str | os.PathLike | None = None, start: N.NoiseMo
 
     else:
         start = start.replace(dot_model=0.0)
-        names = [nm for nm in names if nm not in DOT_PARAMETERS]
+        names = [nm for nm in names if nm not in DOT_PARAMETERS + DOT_TAIL_PARAMETERS]
         for nm in DOT_PARAMETERS:
             reasons[nm] = "kept: used by the dot-level model only"
+        for nm in DOT_TAIL_PARAMETERS:
+            reasons[nm] = "kept: not asked for (no heavy tail fitted)"
     if not use_shape and not dot_model:
         names = [nm for nm in names if nm not in SHAPE_PARAMETERS]
         for nm in SHAPE_PARAMETERS:
@@ -822,8 +910,14 @@ def synthetic_table(params: N.NoiseModelParams, ranges_in: Sequence[float], inte
     tv = N.TargetView(jnp.asarray(centre, jnp.float32), jnp.asarray(u, jnp.float32),
                       jnp.asarray(v, jnp.float32), jnp.asarray(normal, jnp.float32))
     keys = jax.random.split(jax.random.PRNGKey(seed), n)
-    obs_fn = jax.jit(jax.vmap(N.observe, in_axes=(None, 0, None, None, 0, 0, None, 0, None, 0)))
-    obs = obs_fn(params, keys, jnp.zeros(3), jnp.eye(3), tv, jnp.asarray(inten, jnp.float32), intr, fb, 0.0, fs)
+
+    def observe(key, target, intensity, fab_bias, fab_shape, dots):
+        # The per-dot offsets reach the dot-level model too (dot_model = 1).
+        return N.observe(params, key, jnp.zeros(3), jnp.eye(3), target, intensity, intr, fab_bias, 0.0,
+                         fab_shape, dot_offsets=dots)
+
+    obs = jax.jit(jax.vmap(observe))(keys, tv, jnp.asarray(inten, jnp.float32), fb, fs,
+                                     jnp.asarray(offs, jnp.float32))
     det = np.asarray(obs.detected)
     pos = np.asarray(obs.position, np.float64)
     bled = np.asarray(obs.bled)

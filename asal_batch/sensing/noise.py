@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 from typing import Any, NamedTuple
 
@@ -80,12 +81,20 @@ TARGET_EXTENT = float(np.sqrt(np.mean(np.sum((DOT_UV - DOT_UV.mean(axis=0)) ** 2
 #: Reference image scale of the bleeding threshold: f / r of the 12 mm lens at
 #: the VAP [px/m] (see ``exposure_bleed_size_exponent``).
 SIZE_REF = C.focal_px(C.DEFAULT_LENS) / LIGHT_REF_RANGE
+#: The closest pair of dots (indices into :data:`DOT_UV`): the first to bleed
+#: together when over-exposed dots bloom (the key dot and its nearest corner).
+BLEED_PAIR = tuple(int(i) for i in min(
+    ((i, j) for i in range(len(DOT_UV)) for j in range(i + 1, len(DOT_UV))),
+    key=lambda ij: float(np.linalg.norm(DOT_UV[ij[0]] - DOT_UV[ij[1]]))))
+#: Housing lights in the camera frame (OpenCV axes): a ring of radius
+#: ``LIGHT_RING_RADIUS_IN`` in the lens plane, every lamp pointing along the
+#: optical axis (asal_batch.scene puts them there).
+_RING_ANGLES = 2.0 * np.pi * np.arange(C.LIGHTS_PER_HOUSING) / C.LIGHTS_PER_HOUSING
+HOUSING_LIGHTS_CAM = C.LIGHT_RING_RADIUS_IN * C.INCH * np.stack(
+    [-np.cos(_RING_ANGLES), -np.sin(_RING_ANGLES), np.zeros_like(_RING_ANGLES)], axis=1)
 #: fold_in constants of the fabrication-shape draws (see :func:`observe`).
 _FAB_NOISE_STREAM = 0x66616230
 _FAB_FIT_STREAM = 0x66616231
-#: Logistic width in log exposure of the onset of saturated-dot centroid
-#: noise (``dot_saturated_sigma_px``). choice: 0.1, as the bleed transition.
-DOT_SATURATION_WIDTH = 0.1
 #: fold_in constants of the dot-level model's draws.
 _DOT_NOISE_STREAM = 0x646F7430
 _DOT_FIT_STREAM = 0x646F7431
@@ -255,12 +264,45 @@ class NoiseModelParams:
             ``(s / s_ref)^k`` (``s`` the image scale, as for bleeding).
             choice: 0.0.
         dot_saturated_sigma_px: Extra centroid noise of saturated dots [px],
-            added in quadrature with weight ``sigmoid((log E - log
-            dot_saturation_exposure) / DOT_SATURATION_WIDTH)``: a clipped dot's
+            added in quadrature with weight ``sigmoid((log E_peak - log
+            dot_saturation_exposure) / dot_saturation_width)`` (``E_peak`` the
+            brightest dot's exposure): a clipped dot's
             centroid comes from the edge of its plateau, not its intensity
             profile. choice: 0.0 (renders: about 1.7 px above E = 1.9).
         dot_saturation_exposure: Exposure at which that noise is half on.
             choice: 1.0.
+        dot_saturation_width: Logistic width of that onset in log exposure.
+            choice: 0.1, as the bleed transition.
+        dot_saturated_column_ratio: The saturated-dot noise along the CCD
+            columns (image y) over that across them: an over-full well spills
+            along its column first (``CCDParams.bloom_column_stretch``).
+            choice: 1.0.
+        dot_plane_offset_m: How far behind the dots' centres (along the
+            target normal, away from the camera) their apparent pattern lies
+            [m] (dot-level model). The dots stand proud of the mask and are
+            lit from the camera ring: their visible faces, their side walls
+            and the brightness gradient across each dot move the intensity
+            centroids, which scales the pattern about the point of the target
+            nearest the lights. That reads as a small range error and a
+            lateral one towards that point, growing at close range. choice:
+            0.0 (renders: about 5e-5 m, the size of the 0.003 in relief).
+        dot_saturated_outlier_prob: Extra probability, for saturated images,
+            that the centroids are outliers (noise times ``outlier_scale``),
+            weighted like ``dot_saturated_sigma_px``: where the plateau of a
+            clipped dot starts to bloom, its edge moves by a pixel on one side
+            only. Added to ``outlier_prob``. choice: 0.0.
+        exposure_model: Which exposure the lighting terms use. 0: one
+            exposure per target, ``intensity * (r_ref / r)^2 *
+            cos(theta_off)^beam_exponent`` at its centre
+            (:func:`log_exposure`). 1: the housing's five spotlights and the
+            room light lighting each dot (:func:`dot_log_exposures`, the
+            lights of :mod:`asal_batch.constants`): the dimmest dot sets
+            whether the target is lit, the closest pair of dots whether it
+            bleeds (both must bloom across their gap), the brightest dot the
+            saturated-dot terms and the centre the centroid noise. A target off the lights' axis is lit unevenly,
+            so its two sides bleed at different ranges. A float, like
+            ``dot_model``. choice: 0.0 (runs as before); the calibrated file
+            sets 1.
     """
 
     pixel_sigma_px: float = 0.25
@@ -295,6 +337,11 @@ class NoiseModelParams:
     dot_sigma_scale_exponent: float = 0.0
     dot_saturated_sigma_px: float = 0.0
     dot_saturation_exposure: float = 1.0
+    dot_plane_offset_m: float = 0.0
+    dot_saturated_outlier_prob: float = 0.0
+    exposure_model: float = 0.0
+    dot_saturation_width: float = 0.1
+    dot_saturated_column_ratio: float = 1.0
 
     # -- immutable update and (de)serialisation -------------------------------
     def replace(self, **changes: Any) -> "NoiseModelParams":
@@ -525,7 +572,101 @@ def log_exposure(params: NoiseModelParams, p_cam, intensity):
     )
 
 
-def detection_probabilities(params: NoiseModelParams, log_e, log_size=None):
+def _dot_radiance(q, n_t, intensity):
+    """Diffuse radiance of a white dot lit by the housing and the room (arbitrary units).
+
+    The lighting of the render (:mod:`asal_batch.scene`): each housing lamp a
+    spotlight along the optical axis (``cos^LIGHT_EXPONENT`` inside
+    ``LIGHT_CUTOFF_DEG``, attenuation ``LIGHT_ATTENUATION``) times the
+    Lambert cosine; the room light a directional light from the camera plus
+    an ambient term, not scaled by the housing intensity.
+
+    Args:
+        q: Dot centre(s) in the camera frame (..., 3) [m].
+        n_t: Target normal towards the camera (..., 3).
+        intensity: Relative housing light intensity.
+
+    Returns:
+        Radiance, shape (...).
+    """
+    lamps = jnp.asarray(HOUSING_LIGHTS_CAM, q.dtype)
+    d = q[..., None, :] - lamps  # lamp -> dot, (..., lamps, 3)
+    dist = jnp.maximum(jnp.linalg.norm(d, axis=-1), _tiny(q))
+    cos_spot = d[..., 2] / dist
+    spot = jnp.where(cos_spot > math.cos(math.radians(C.LIGHT_CUTOFF_DEG)),
+                     jnp.maximum(cos_spot, 0.0) ** C.LIGHT_EXPONENT, 0.0)
+    a0, a1, a2 = C.LIGHT_ATTENUATION
+    att = 1.0 / (a0 + a1 * dist + a2 * dist * dist)
+    lambert = jnp.maximum(-jnp.sum(d * n_t[..., None, :], axis=-1) / dist, 0.0)
+    housing = C.LIGHT_DIFFUSE_AT_UNIT_INTENSITY * jnp.sum(spot * att * lambert, axis=-1)
+    room = C.ROOM_LIGHT_DIFFUSE * jnp.maximum(-n_t[..., 2], 0.0) + C.ROOM_LIGHT_AMBIENT
+    return jnp.asarray(intensity, q.dtype) * housing + room
+
+
+def dot_log_exposures(centre_c, u_c, v_c, intensity):
+    """log exposure of each dot under the housing and room lights (``exposure_model`` = 1).
+
+    Normalised so that a target facing the camera on its axis at the VAP
+    range, at intensity 1, has exposure 1 (as :func:`log_exposure`).
+
+    Args:
+        centre_c: Target centre in the camera frame (3,) [m].
+        u_c: Target u axis in the camera frame (3,).
+        v_c: Target v axis in the camera frame (3,).
+        intensity: Relative housing light intensity.
+
+    Returns:
+        ``(log_e_dots, log_e_centre)``: (n_dots,) and ().
+    """
+    centre_c = jnp.asarray(centre_c)
+    dtype = centre_c.dtype
+    u_c, v_c = jnp.asarray(u_c, dtype), jnp.asarray(v_c, dtype)
+    n = jnp.cross(u_c, v_c)
+    n_t = jnp.where(jnp.dot(n, centre_c) > 0.0, -n, n)
+    uv = jnp.asarray(DOT_UV, dtype)
+    q = centre_c + uv[:, 0:1] * u_c + uv[:, 1:2] * v_c
+    ref = _dot_radiance(jnp.array([0.0, 0.0, LIGHT_REF_RANGE], dtype), jnp.array([0.0, 0.0, -1.0], dtype), 1.0)
+    tiny = _tiny(centre_c)
+    log_dots = jnp.log(jnp.maximum(_dot_radiance(q, jnp.broadcast_to(n_t, q.shape), intensity), tiny) / ref)
+    log_centre = jnp.log(jnp.maximum(_dot_radiance(centre_c, n_t, intensity), tiny) / ref)
+    return log_dots, log_centre
+
+
+def exposure_terms(params: NoiseModelParams, centre_c, u_c, v_c, intensity):
+    """The exposures the lighting terms use (see ``NoiseModelParams.exposure_model``).
+
+    Args:
+        params: Model parameters.
+        centre_c: Target centre in the camera frame (3,) [m].
+        u_c: Target u axis in the camera frame (3,).
+        v_c: Target v axis in the camera frame (3,).
+        intensity: Relative housing light intensity.
+
+    Returns:
+        :class:`Exposures` (log exposures): of the target (centroid noise),
+        of its dimmest dot (lit), of the dimmer of its closest pair
+        (bleeding) and of its brightest dot (saturated-dot terms). With
+        ``exposure_model`` = 0 all four are :func:`log_exposure` of the centre.
+    """
+    simple = log_exposure(params, centre_c, intensity)
+    log_dots, log_centre = dot_log_exposures(centre_c, u_c, v_c, intensity)
+    use = params.exposure_model > 0.5
+    lit = jnp.min(log_dots)
+    bleed = jnp.minimum(log_dots[BLEED_PAIR[0]], log_dots[BLEED_PAIR[1]])
+    peak = jnp.max(log_dots)
+    return Exposures(*(jnp.where(use, x, simple) for x in (log_centre, lit, bleed, peak)))
+
+
+class Exposures(NamedTuple):
+    """The log exposures of one target image (:func:`exposure_terms`)."""
+
+    centre: jnp.ndarray
+    lit: jnp.ndarray
+    bleed: jnp.ndarray
+    peak: jnp.ndarray
+
+
+def detection_probabilities(params: NoiseModelParams, log_e, log_size=None, log_e_bleed=None):
     """Probabilities of being lit enough and of bleeding, from log-exposure.
 
     Args:
@@ -534,6 +675,8 @@ def detection_probabilities(params: NoiseModelParams, log_e, log_size=None):
         log_size: ``log(s / s_ref)`` of the pattern's image scale (see
             :func:`log_image_scale`), or None: the bleeding threshold does not
             depend on it (as before ``exposure_bleed_size_exponent``).
+        log_e_bleed: log exposure the bleeding term uses (the closest pair of
+            dots, :func:`exposure_terms`); None: ``log_e``.
 
     Returns:
         ``(p_lit, p_bleed)``, logistic in log-exposure about ``exposure_min``
@@ -544,7 +687,8 @@ def detection_probabilities(params: NoiseModelParams, log_e, log_size=None):
     log_bleed = jnp.log(params.exposure_bleed)
     if log_size is not None:
         log_bleed = log_bleed + params.exposure_bleed_size_exponent * log_size
-    p_bleed = jax.nn.sigmoid((log_e - log_bleed) / params.exposure_bleed_width)
+    log_e_bleed = log_e if log_e_bleed is None else log_e_bleed
+    p_bleed = jax.nn.sigmoid((log_e_bleed - log_bleed) / params.exposure_bleed_width)
     return p_lit, p_bleed
 
 
@@ -832,22 +976,75 @@ def planar_pose(img):
     return jnp.where(first, ta, tb), jnp.where(first, ea, eb)
 
 
-def dot_sigma(params: NoiseModelParams, log_e, log_size):
+def dot_sigma(params: NoiseModelParams, log_e, log_size, log_e_peak=None):
     """Centroid noise of one dot per image axis [px] (dot-level model).
 
     Args:
         params: Model parameters.
-        log_e: log exposure of the target image (:func:`log_exposure`).
+        log_e: log exposure of the target image (:func:`exposure_terms`).
         log_size: ``log(s / s_ref)`` of its image scale (:func:`log_image_scale`).
+        log_e_peak: log exposure of its brightest dot (the saturated-dot
+            term); None: ``log_e``.
 
     Returns:
-        ``dot_sigma_px * E^a * (s / s_ref)^b``.
+        (..., 2): along image x and y, ``dot_sigma_px * E^a * (s / s_ref)^b``
+        in quadrature with the saturated-dot noise (times
+        ``dot_saturated_column_ratio`` along y).
     """
     core = params.dot_sigma_px * jnp.exp(params.dot_sigma_exposure_exponent * log_e
                                          + params.dot_sigma_scale_exponent * log_size)
-    # Saturated dots: the centroid comes from the clipped plateau's edge.
-    sat = jax.nn.sigmoid((log_e - jnp.log(params.dot_saturation_exposure)) / DOT_SATURATION_WIDTH)
-    return jnp.sqrt(core**2 + sat * params.dot_saturated_sigma_px**2)
+    # Saturated dots: the centroid comes from the clipped plateau's edge, which
+    # blooms along the CCD columns (image y) more than across them.
+    peak = log_e if log_e_peak is None else log_e_peak
+    sat = dot_saturation(params, peak) * params.dot_saturated_sigma_px**2
+    ratio = params.dot_saturated_column_ratio
+    return jnp.stack([jnp.sqrt(core**2 + sat), jnp.sqrt(core**2 + sat * ratio**2)], axis=-1)
+
+
+def dot_saturation(params: NoiseModelParams, log_e):
+    """Weight of the saturated-dot terms of an image (dot-level model), in [0, 1].
+
+    Args:
+        params: Model parameters.
+        log_e: log exposure of the brightest dot of the image (:func:`exposure_terms`).
+
+    Returns:
+        ``sigmoid((log E - log dot_saturation_exposure) / dot_saturation_width)``.
+    """
+    return jax.nn.sigmoid((log_e - jnp.log(params.dot_saturation_exposure)) / params.dot_saturation_width)
+
+
+def dot_outlier_probability(params: NoiseModelParams, log_e):
+    """Probability that an image's centroids are outliers (dot-level model).
+
+    Args:
+        params: Model parameters.
+        log_e: log exposure of the brightest dot of the image (:func:`exposure_terms`).
+
+    Returns:
+        ``outlier_prob + dot_saturated_outlier_prob * dot_saturation``, at most 1.
+    """
+    p = params.outlier_prob + params.dot_saturated_outlier_prob * dot_saturation(params, log_e)
+    return jnp.clip(p, 0.0, 1.0)
+
+
+def apparent_dot_centre(params: NoiseModelParams, centre_c, u_c, v_c):
+    """Centre of the dots' apparent plane (:attr:`NoiseModelParams.dot_plane_offset_m`).
+
+    Args:
+        params: Model parameters.
+        centre_c: Target centre in the camera frame (3,) [m].
+        u_c: Target u axis in the camera frame (3,).
+        v_c: Target v axis in the camera frame (3,).
+
+    Returns:
+        The centre moved ``dot_plane_offset_m`` along the target normal, away
+        from the camera (3,) [m].
+    """
+    centre_c = jnp.asarray(centre_c)
+    n = jnp.cross(jnp.asarray(u_c, centre_c.dtype), jnp.asarray(v_c, centre_c.dtype))
+    away = jnp.where(jnp.dot(n, centre_c) < 0.0, -n, n)
+    return centre_c + params.dot_plane_offset_m * away
 
 
 def dot_pose_sensitivity(img):
@@ -857,16 +1054,30 @@ def dot_pose_sensitivity(img):
         img: (n_dots, 2) normalised image points (:func:`dot_image_points`).
 
     Returns:
-        (3,) ``sqrt(sum_j (d position_k / d img_j)^2)`` [m per normalised
-        unit]: times the per-coordinate centroid noise (normalised, i.e.
-        ``dot_sigma / f``) it is the position's std per camera axis.
+        (3, 2) ``sqrt(sum_j (d position_k / d img_ja)^2)`` for image axis
+        ``a`` in (x, y) [m per normalised unit]: with the per-axis centroid
+        noise ``s_a`` (normalised, i.e. ``dot_sigma / f``) the position's std
+        per camera axis is ``sqrt(sum_a (s_a g_ka)^2)`` (:func:`dot_position_sigma`).
     """
     jac = jax.jacfwd(lambda q: planar_pose(q)[0])(jnp.asarray(img))
-    return jnp.sqrt(jnp.sum(jac * jac, axis=(1, 2)))
+    return jnp.sqrt(jnp.sum(jac * jac, axis=1))
+
+
+def dot_position_sigma(sig_norm, gain):
+    """Per-camera-axis std of the planar pose from per-image-axis centroid noise.
+
+    Args:
+        sig_norm: (..., 2) centroid noise along image x and y, normalised units.
+        gain: (..., 3, 2) sensitivities (:func:`dot_pose_sensitivity`).
+
+    Returns:
+        (..., 3) std [m].
+    """
+    return jnp.sqrt(jnp.sum((sig_norm[..., None, :] * gain) ** 2, axis=-1))
 
 
 def dot_level_position(params: NoiseModelParams, key, centre_c, u_c, v_c, dot_offsets, mask_shift, log_e,
-                       f_px):
+                       f_px, log_e_peak=None):
     """The dot-level model's position estimate of one target (camera frame, shadows excluded).
 
     Args:
@@ -878,6 +1089,7 @@ def dot_level_position(params: NoiseModelParams, key, centre_c, u_c, v_c, dot_of
         dot_offsets: (n_dots, 2) dot placement errors in (u, v) [m], or None.
         mask_shift: (2,) mask shift in (u, v) [m], or None.
         log_e: log exposure of the image.
+        log_e_peak: log exposure of its brightest dot; None: ``log_e``.
         f_px: Focal length [px].
 
     Returns:
@@ -887,14 +1099,17 @@ def dot_level_position(params: NoiseModelParams, key, centre_c, u_c, v_c, dot_of
         pipeline would keep the fit (its reprojection error drawn against
         ``fab_fit_limit_px``).
     """
-    img = dot_image_points(centre_c, u_c, v_c, dot_offsets, mask_shift)
+    img = dot_image_points(apparent_dot_centre(params, centre_c, u_c, v_c), u_c, v_c, dot_offsets, mask_shift)
     dtype = img.dtype
-    sig = dot_sigma(params, log_e, log_image_scale(centre_c, f_px)) / f_px
+    log_e_peak = log_e if log_e_peak is None else log_e_peak
+    sig = dot_sigma(params, log_e, log_image_scale(centre_c, f_px), log_e_peak) / f_px  # (x, y)
     eps = jax.random.normal(jax.random.fold_in(key, _DOT_NOISE_STREAM), img.shape, dtype)
-    # Heavy tail: some images' centroids are much worse (saturated or dim dots).
-    outlier = jax.random.uniform(jax.random.fold_in(key, _DOT_OUTLIER_STREAM), dtype=dtype) < params.outlier_prob
+    # Heavy tail: some images' centroids are much worse (blooming onset, a dot
+    # partly hidden).
+    p_out = dot_outlier_probability(params, log_e_peak)
+    outlier = jax.random.uniform(jax.random.fold_in(key, _DOT_OUTLIER_STREAM), dtype=dtype) < p_out
     position, rms = planar_pose(img + jnp.where(outlier, params.outlier_scale, 1.0) * sig * eps)
-    sigma = sig * dot_pose_sensitivity(img)
+    sigma = dot_position_sigma(sig, dot_pose_sensitivity(img))
     p_fit = fit_probability_px(params, rms * f_px)
     fit_ok = jax.random.uniform(jax.random.fold_in(key, _DOT_FIT_STREAM), dtype=dtype) < p_fit
     return position, sigma, fit_ok
@@ -1040,9 +1255,10 @@ def observe(
     in_view, cos_view = visibility(params, centre_c, u_c, v_c, n_c, intr)
 
     # -- lighting ---------------------------------------------------------------
-    log_e = log_exposure(params, centre_c, intensity)
+    expo = exposure_terms(params, centre_c, u_c, v_c, intensity)
+    log_e = expo.centre
     # The size term is 0 * finite with the default exponent: p_bleed unchanged.
-    p_lit, p_bleed = detection_probabilities(params, log_e, log_image_scale(centre_c, intr.f_px))
+    p_lit, p_bleed = detection_probabilities(params, expo.lit, log_image_scale(centre_c, intr.f_px), expo.bleed)
     lit = jax.random.uniform(k_lit, dtype=dtype) < p_lit
     bled = jax.random.uniform(k_bleed, dtype=dtype) < p_bleed
     detected = in_view & lit & ~bled
@@ -1109,7 +1325,7 @@ def observe(
     # parameter set can switch it without a new trace; with dot_model = 0 the
     # outputs above are untouched.
     pos_d, sigma_d, fit_d = dot_level_position(params, key, centre_c, u_c, v_c, dot_offsets, mask_shift, log_e,
-                                               intr.f_px)
+                                               intr.f_px, expo.peak)
     use_dots = params.dot_model > 0.5
     position = jnp.where(use_dots, pos_d + vector_to_camera(shadow_w, cam_rot), position)
     position_sigma = jnp.where(use_dots, sigma_d, position_sigma)
