@@ -919,8 +919,8 @@ def _calibration_md(res, acc_cal, acc_def, acc_fit, images, res_ns, acc_ns) -> s
              "estimator itself. Each dot is lit by the housing lamps and the room light (`exposure_model = "
              "1`): the dimmest dot decides whether the target is lit, the closest pair whether it bleeds. "
              "Fitted: the centroid noise (with its saturated part, stronger along the CCD columns), the "
-             "apparent plane of the dots, the outlier rates, the lighting thresholds and the fit-rejection "
-             "limit."),
+             "apparent plane of the dots, the outlier rates (with their onset at the blooming exposure), the "
+             "lighting thresholds and the fit-rejection limit."),
             "",
             "Calibrated parameters on the fit cells (in-sample):", "", _summary_md(acceptance_summary(acc_fit)), "",
             _acceptance_md(acc_cal, "Held-out cells, calibrated parameters"), "",

@@ -244,10 +244,10 @@ def test_saturated_images_draw_outliers():
     tgt = _target(p, u, v, n)
     keys = jax.random.split(jax.random.PRNGKey(4), 4000)
     zeros = jnp.zeros((len(C.TARGET_DOTS_IN), 2), jnp.float32)
-    base = DOT_PARAMS.replace(dot_sigma_px=0.05, outlier_scale=5.0, dot_saturation_width=0.02)
+    base = DOT_PARAMS.replace(dot_sigma_px=0.05, outlier_scale=5.0)
     sd = {}
-    for name, params in (("off", base), ("sat", base.replace(dot_saturated_outlier_prob=0.4, dot_saturation_exposure=1e-3)),
-                         ("unsat", base.replace(dot_saturated_outlier_prob=0.4, dot_saturation_exposure=1e3))):
+    for name, params in (("off", base), ("sat", base.replace(dot_saturated_outlier_prob=0.4, dot_outlier_exposure=1e-3)),
+                         ("unsat", base.replace(dot_saturated_outlier_prob=0.4, dot_outlier_exposure=1e3))):
         obs = _observe_keys(params, keys, tgt, zeros, jnp.zeros(2, jnp.float32))
         det = np.asarray(obs.detected)
         sd[name] = np.asarray(obs.position - obs.true_position)[det].std(axis=0)

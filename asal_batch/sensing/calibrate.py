@@ -56,8 +56,8 @@ is a two-component mixture: with probability ``Phi(-gap / (s |grad gap|))``
 branch's centre is the mean. The dots' apparent plane lies
 ``dot_plane_offset_m`` behind them (the model is linear in that fraction of a
 millimetre: the planar pose's derivative with respect to it is precomputed),
-and the outlier probability of an image grows with the saturation of its
-brightest dot (``dot_saturated_outlier_prob``). With ``exposure_model = 1`` the
+and the outlier probability of an image grows once its brightest dot passes
+``dot_outlier_exposure`` (``dot_saturated_outlier_prob``). With ``exposure_model = 1`` the
 exposures are each dot's lighting by the housing lamps
 (:func:`~asal_batch.sensing.noise.exposure_terms`): ``p_lit`` of the dimmest
 dot, ``p_bleed`` of the closest pair.
@@ -145,6 +145,7 @@ TRANSFORMS = {
     "dot_saturation_exposure": "log",
     "dot_saturation_width": "width",
     "dot_saturated_column_ratio": "log",
+    "dot_outlier_exposure": "log",
     "dot_plane_offset_m": "mm",
     "dot_saturated_outlier_prob": "logit",
 }
@@ -642,7 +643,7 @@ def identifiable_parameters(df, min_events: int = 3, min_width_events: int = 10)
     sat = df["saturated"].to_numpy().astype(bool) if "saturated" in df.columns else np.zeros(len(df), bool)
     n_sat, n_uns = int(np.sum(det & sat)), int(np.sum(det & ~sat))
     for nm in ("dot_saturated_sigma_px", "dot_saturation_exposure", "dot_saturated_outlier_prob",
-               "dot_saturated_column_ratio"):
+               "dot_saturated_column_ratio", "dot_outlier_exposure"):
         decide(nm, n_sat >= 10 and n_uns >= 10, f"{n_sat} saturated and {n_uns} unsaturated poses",
                f"{n_sat} saturated, {n_uns} unsaturated poses (< 10)")
     # The apparent dot plane shows as a bias that grows at close range.
@@ -770,7 +771,7 @@ def fit(batch: ImageBatch, start: N.NoiseModelParams | None = None, names: Seque
 #: Parameters of the dot-level model only (``dot_model`` = 1).
 DOT_PARAMETERS = ("dot_sigma_px", "dot_sigma_exposure_exponent", "dot_sigma_scale_exponent",
                   "dot_saturated_sigma_px", "dot_saturation_exposure", "dot_plane_offset_m",
-                  "dot_saturated_outlier_prob", "dot_saturated_column_ratio")
+                  "dot_saturated_outlier_prob", "dot_saturated_column_ratio", "dot_outlier_exposure")
 #: Parameters the dot-level fit adds that a target-level fit keeps (the
 #: heavy tail of partly hidden dots, which the target-level model never fitted).
 DOT_TAIL_PARAMETERS = ("outlier_prob",)

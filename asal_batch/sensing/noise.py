@@ -95,6 +95,11 @@ HOUSING_LIGHTS_CAM = C.LIGHT_RING_RADIUS_IN * C.INCH * np.stack(
 #: fold_in constants of the fabrication-shape draws (see :func:`observe`).
 _FAB_NOISE_STREAM = 0x66616230
 _FAB_FIT_STREAM = 0x66616231
+#: Logistic width in log exposure of the onset of saturated-image outliers
+#: (``dot_saturated_outlier_prob``). choice: 0.02. The renders' onset is sharp:
+#: of the fit images whose brightest dot is at 0.85-0.95 of the exposure where
+#: outliers start, none is a 5-sigma outlier; from 0.95 to 1.0, 17 % are.
+DOT_OUTLIER_WIDTH = 0.02
 #: fold_in constants of the dot-level model's draws.
 _DOT_NOISE_STREAM = 0x646F7430
 _DOT_FIT_STREAM = 0x646F7431
@@ -286,11 +291,15 @@ class NoiseModelParams:
             nearest the lights. That reads as a small range error and a
             lateral one towards that point, growing at close range. choice:
             0.0 (renders: about 5e-5 m, the size of the 0.003 in relief).
-        dot_saturated_outlier_prob: Extra probability, for saturated images,
-            that the centroids are outliers (noise times ``outlier_scale``),
-            weighted like ``dot_saturated_sigma_px``: where the plateau of a
-            clipped dot starts to bloom, its edge moves by a pixel on one side
-            only. Added to ``outlier_prob``. choice: 0.0.
+        dot_saturated_outlier_prob: Extra probability, for over-exposed
+            images, that the centroids are outliers (noise times
+            ``outlier_scale``): where the plateau of a clipped dot starts to
+            bloom, its edge moves by a pixel on one side only. Added to
+            ``outlier_prob`` once the brightest dot passes
+            ``dot_outlier_exposure`` (logistic of width
+            :data:`DOT_OUTLIER_WIDTH`). choice: 0.0.
+        dot_outlier_exposure: Exposure of the brightest dot above which those
+            outliers start. choice: 1.0.
         exposure_model: Which exposure the lighting terms use. 0: one
             exposure per target, ``intensity * (r_ref / r)^2 *
             cos(theta_off)^beam_exponent`` at its centre
@@ -342,6 +351,7 @@ class NoiseModelParams:
     exposure_model: float = 0.0
     dot_saturation_width: float = 0.1
     dot_saturated_column_ratio: float = 1.0
+    dot_outlier_exposure: float = 1.0
 
     # -- immutable update and (de)serialisation -------------------------------
     def replace(self, **changes: Any) -> "NoiseModelParams":
@@ -1022,9 +1032,11 @@ def dot_outlier_probability(params: NoiseModelParams, log_e):
         log_e: log exposure of the brightest dot of the image (:func:`exposure_terms`).
 
     Returns:
-        ``outlier_prob + dot_saturated_outlier_prob * dot_saturation``, at most 1.
+        ``outlier_prob + dot_saturated_outlier_prob * sigmoid((log E -
+        log dot_outlier_exposure) / DOT_OUTLIER_WIDTH)``, at most 1.
     """
-    p = params.outlier_prob + params.dot_saturated_outlier_prob * dot_saturation(params, log_e)
+    gate = jax.nn.sigmoid((log_e - jnp.log(params.dot_outlier_exposure)) / DOT_OUTLIER_WIDTH)
+    p = params.outlier_prob + params.dot_saturated_outlier_prob * gate
     return jnp.clip(p, 0.0, 1.0)
 
 
