@@ -204,6 +204,18 @@ def test_no_target_in_dark_noisy_frame():
     assert res.status == "no_target" and res.position is None
 
 
+def test_dot_cut_by_the_image_border_is_rejected():
+    """A dot half out of the frame would pull the pose by a radius: its blob is rejected as "border"."""
+    img = np.zeros((C.IMAGE_HEIGHT_PX, C.IMAGE_WIDTH_PX), np.uint8)
+    yy, xx = np.mgrid[:C.IMAGE_HEIGHT_PX, :C.IMAGE_WIDTH_PX]
+    for cx, cy in ((300, 200), (300, C.IMAGE_HEIGHT_PX - 4)):
+        img[(xx - cx) ** 2 + (yy - cy) ** 2 <= 12**2] = 200
+    blobs, _ = P.find_blobs(img)
+    by_row = sorted(blobs, key=lambda b: b.centroid[1])
+    assert [b.reason for b in by_row] == ["", "border"]
+    assert by_row[0].accepted and not by_row[1].accepted
+
+
 # ---------------------------------------------------------------------------
 # CCD model and annotation
 # ---------------------------------------------------------------------------

@@ -182,7 +182,7 @@ class Blob:
         aspect: Minor/major axis ratio of its second moments.
         solidity: Area / convex hull area.
         saturated_px: Pixels at or above the saturation level.
-        accepted: Passed the area and shape tests.
+        accepted: Passed the area and shape tests and does not touch the image border.
         reason: Why it was rejected ("" if accepted).
     """
 
@@ -443,6 +443,10 @@ def find_blobs(image: np.ndarray, params: PipelineParams = PipelineParams()) -> 
             reason = "elongated"
         elif solidity < params.min_solidity:
             reason = "not convex"
+        elif x0 == 0 or y0 == 0 or x0 + bw >= grey.shape[1] or y0 + bh >= grey.shape[0]:
+            # Cut by the image border: its centroid lies inside the dot's true
+            # centre by up to a radius, so it cannot give a pose.
+            reason = "border"
         blobs.append(Blob(np.array([cx, cy]), area, aspect, solidity, sat, reason == "", reason))
     return blobs, thr
 
