@@ -23,7 +23,8 @@ class housing_lights:
     MuJoCo's renderer shades with at most 8 lights (the headlight included); the
     scene has five per housing, so rendering with all ten on silently dropped three
     of the right housing's and its target came out half as bright. The other
-    housing's lamps, 1.9 m away and aimed past the target, add nothing to a
+    housing's lamps, 1.86 m away (the cameras sit at +/-0.93 m on the end
+    effector) and aimed past the target, add nothing to a
     camera's own picture, so each camera is rendered with its own housing lit.
 
     Args:

@@ -50,11 +50,6 @@ PIVOT_DAMPING_RATIO = 0.5
 #: Stiffness used for a pivot direction the frame model finds (numerically) rigid
 #: [N m/rad]. choice.
 PIVOT_RIGID_STIFFNESS = 1.0e6
-#: Housing lights (defined in :mod:`asal_batch.constants`, where the camera
-#: model's exposure reads them too).
-LIGHT_DIFFUSE_AT_UNIT_INTENSITY = C.LIGHT_DIFFUSE_AT_UNIT_INTENSITY
-LIGHT_CUTOFF_DEG = C.LIGHT_CUTOFF_DEG
-LIGHT_EXPONENT = C.LIGHT_EXPONENT
 #: MuJoCo physics options for the install scene. choice: implicit integration lets
 #: the stiff wrist and pivot springs run at 2 ms; few solver iterations (no
 #: persistent contacts but the finger pairs).
@@ -375,11 +370,11 @@ def build_install_scene(plan: AssemblyPlan, number: int, *, gravity_scale: float
         for k in range(C.LIGHTS_PER_HOUSING):
             a = 2 * math.pi * k / C.LIGHTS_PER_HOUSING
             off = C.LIGHT_RING_RADIUS_IN * C.INCH * np.array([0.0, math.cos(a), math.sin(a)])
-            dif = LIGHT_DIFFUSE_AT_UNIT_INTENSITY * light_intensity
+            dif = C.LIGHT_DIFFUSE_AT_UNIT_INTENSITY * light_intensity
             ET.SubElement(ee, "light", {
                 "name": f"light_{side}{k}", "pos": _fmt(cp + off), "dir": "1 0 0", "mode": "fixed",
                 "diffuse": _fmt([dif] * 3), "specular": _fmt([0.1 * dif] * 3), "ambient": "0 0 0",
-                "cutoff": f"{LIGHT_CUTOFF_DEG}", "exponent": f"{LIGHT_EXPONENT}",
+                "cutoff": f"{C.LIGHT_CUTOFF_DEG}", "exponent": f"{C.LIGHT_EXPONENT}",
                 "castshadow": "true", "attenuation": _fmt(C.LIGHT_ATTENUATION)})
     if ins.new_node is not None:
         # Single install: the strut arrives with its free-end node pre-attached (paper §2);

@@ -25,10 +25,9 @@ validate``). The rendering loop is :func:`render_images`; its one-install
 renderer :class:`InstallShooter` (and :func:`make_shooter`, the cached
 helper the pipeline tests use) can be used alone.
 
-Optional hook: if a module ``asal_batch.vision_episode`` exists and defines
-``matched_comparison(out_dir, quick, seed) -> str`` (markdown: the same
-installations run with the rendered vision sensor and the statistical one),
-its text becomes a section of the report; if not, the report says so.
+The report's matched-episode section is
+:func:`asal_batch.vision_episode.matched_comparison` (the same installations
+run with the rendered vision sensor and the statistical one).
 
 Frames and units: errors are in the camera frame (OpenCV axes: x right, y
 down, z forward = range) and reported in inches; the tables keep SI.
@@ -205,9 +204,6 @@ class InstallShooter:
         m = self.model
         # The scene was built at intensity 1.0: the lights scale linearly from there.
         self._light0 = (m.light_diffuse.copy(), m.light_specular.copy(), m.light_ambient.copy())
-        names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_LIGHT, i) or "" for i in range(m.nlight)]
-        # Housing lights are named light_<side><k> (asal_batch.scene).
-        self._light_side = np.array([n[6:7] if n.startswith("light_") else "" for n in names])
         self._renderer = None
         self._opt = mujoco.MjvOption()
         self._opt.geomgroup[3] = 0  # collision proxies are not part of the picture
@@ -317,7 +313,7 @@ class InstallShooter:
         truss = self.plan.truss
         strut = self.scene.install.strut
         node = self.sides[side]
-        wrist = self.data.xpos[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "wrist")]
+        wrist = self.data.xpos[self._wrist_body]
         out = []
         for s in truss.struts_at(node):
             rec = truss.receptacle(s, node)
@@ -337,17 +333,13 @@ class InstallShooter:
     def _render(self, cam: str) -> np.ndarray:
         import mujoco
 
-        # MuJoCo's OpenGL renderer lights a scene with at most 8 lights, the
-        # headlight included: with both housings on (10 lights) the last three
-        # of the right housing were dropped and its target rendered at half
-        # brightness. Only the rendering camera's housing is lit; the other one
-        # is 1.85 m away and adds nothing to this image.
-        side = cam[-1]
-        self.model.light_active[:] = self._light_side == side
+        from asal_batch.render import housing_lights
+
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.model, C.IMAGE_HEIGHT_PX, C.IMAGE_WIDTH_PX)
-        self._renderer.update_scene(self.data, camera=cam, scene_option=self._opt)
-        return self._renderer.render().copy()
+        with housing_lights(self.model, cam):
+            self._renderer.update_scene(self.data, camera=cam, scene_option=self._opt)
+            return self._renderer.render().copy()
 
     def radiance(self, side: str, headroom: float = 16.0) -> np.ndarray:
         """Linear radiance (H, W, 3) of a camera, values above 8-bit white kept.
@@ -590,8 +582,7 @@ def add_predictions(images, params_by_label: dict):
         out[f"model_{label}_p_det"] = np.asarray(mo.p_detect, float)
         # Over both IPPE branches (dot-level model), and with the outlier mixture.
         mean = np.asarray(mo.mixture_mean(), float) / C.INCH
-        pi, k = np.asarray(mo.p_outlier, float)[:, None], float(params.outlier_scale)
-        sd = np.asarray(mo.mixture_sigma(), float) / C.INCH * np.sqrt(1.0 - pi + pi * k * k)
+        sd = np.asarray(mo.predictive_sigma(params.outlier_scale), float) / C.INCH
         for j, ax in enumerate(AXES):
             out[f"model_{label}_mean_{ax}_in"] = mean[:, j]
             out[f"model_{label}_sd_{ax}_in"] = sd[:, j]
@@ -930,8 +921,6 @@ def _calibration_md(res, acc_cal, acc_def, acc_fit, images, res_ns, acc_ns) -> s
             "| parameter | fitted | fitted? |", "|---|---|---|"]
     for name in NoiseModelParams.field_names():
         out.append(f"| {name} | {getattr(res_ns.params, name):.5g} | {'yes' if name in res_ns.names else 'no'} |")
-    out += [
-    ]
     return "\n".join(out) + "\n"
 
 
@@ -983,44 +972,22 @@ def _performance_md(images, wall_s: float, machine: dict, load_start: str, stage
 
 
 def matched_comparison_section(out_dir, quick: bool, seed: int, plan=None, progress: bool = True) -> str:
-    """The optional matched-episode comparison (``asal_batch.vision_episode``).
+    """The matched-episode comparison (:func:`asal_batch.vision_episode.matched_comparison`).
 
     Args:
-        out_dir: Report folder (the module writes its own files there).
+        out_dir: Report folder (the comparison writes its own files there).
         quick: Its smoke size.
         seed: Study seed.
-        plan: Passed on when the function accepts a ``plan`` keyword.
-        progress: Passed on when it accepts a ``progress`` keyword.
+        plan: Assembly plan (the default plan if None).
+        progress: Show progress bars.
 
     Returns:
-        Markdown: the module's ``matched_comparison(out_dir, quick, seed)``
-        text, or a note that the module (or the function) is absent.
+        Markdown: the comparison's section of the report.
     """
-    import importlib
-    import inspect
+    from asal_batch.vision_episode import matched_comparison
 
-    try:
-        mod = importlib.import_module("asal_batch.vision_episode")
-    except ModuleNotFoundError as exc:
-        if exc.name in ("asal_batch.vision_episode",):
-            return ("## Matched episodes (vision sensor vs statistical sensor)\n\n"
-                    "Not run: the module `asal_batch.vision_episode` is absent.\n")
-        raise
-    fn = getattr(mod, "matched_comparison", None)
-    if fn is None:
-        return ("## Matched episodes (vision sensor vs statistical sensor)\n\n"
-                "Not run: `asal_batch.vision_episode` defines no `matched_comparison`.\n")
-    extra = {}
-    try:
-        accepted = inspect.signature(fn).parameters
-    except (TypeError, ValueError):
-        accepted = {}
-    if "plan" in accepted and plan is not None:
-        extra["plan"] = plan
-    if "progress" in accepted:
-        extra["progress"] = progress
-    text = fn(str(out_dir), quick, seed, **extra)
-    return str(text) if text.lstrip().startswith("#") else "## Matched episodes\n\n" + str(text)
+    text = matched_comparison(str(out_dir), quick, seed, plan=plan, progress=progress)
+    return text if text.lstrip().startswith("#") else "## Matched episodes\n\n" + text
 
 
 # ---------------------------------------------------------------------------
@@ -1117,8 +1084,10 @@ def _analyse(images, out: Path, wall: float, load_start: str, header: str, steps
     # The dot-level model (the pipeline's own estimator on the fabricated dots)
     # is the calibrated model; the target-level model with its fabrication
     # shape terms is fitted beside it for comparison.
-    res = K.calibrate(fit_rows, out / "noise_params.json", steps=steps, dot_model=True)
-    res_ns = K.calibrate(fit_rows, out / "noise_params_target.json", steps=steps, use_shape=True)
+    fit_batch = K.batch_from_table(fit_rows)  # shared by both fits
+    res = K.calibrate(fit_rows, out / "noise_params.json", steps=steps, dot_model=True, batch=fit_batch)
+    res_ns = K.calibrate(fit_rows, out / "noise_params_target.json", steps=steps, use_shape=True,
+                         batch=fit_batch)
     t_cal = time.perf_counter() - t_stage
     t_stage = time.perf_counter()
     images = add_predictions(images, {"default": (NoiseModelParams(), False), "calibrated": (res.params, True),

@@ -41,21 +41,20 @@ TRUE = N.NoiseModelParams(
     fab_noise_range_gain=0.25, fab_residual_range_gain=0.1, exposure_bleed=3.0, exposure_bleed_width=0.15,
     exposure_bleed_size_exponent=0.2, exposure_min=0.25, exposure_min_width=0.15,
     fab_residual_range_quad_gain=5.0)
-#: Relative (rel) or absolute (abs) recovery tolerance per parameter.
+#: Relative (rel) or absolute (abs) recovery tolerance per parameter. Fitted
+#: but not checked, because their start values (FIT_START or the defaults)
+#: already lie within any tolerance that the fit's own scatter allows:
+#: pixel_sigma_exponent, fab_scale_gain, fab_residual_range_gain,
+#: fab_residual_range_quad_gain, exposure_bleed_size_exponent.
 TOLERANCES = {
     "pixel_sigma_px": ("rel", 0.20),
     "pixel_sigma_range_px": ("rel", 0.30),
-    "pixel_sigma_exponent": ("abs", 0.60),
     "pixel_sigma_range_exponent": ("abs", 0.60),
-    "fab_scale_gain": ("rel", 0.10),
     "fab_aniso_gain": ("abs", 0.15),
     "fab_noise_lateral_gain": ("rel", 0.20),
     "fab_noise_range_gain": ("rel", 0.20),
-    "fab_residual_range_gain": ("abs", 0.10),
-    "fab_residual_range_quad_gain": ("abs", 4.0),
     "fab_fit_limit_px": ("rel", 0.15),
     "exposure_bleed": ("rel", 0.12),
-    "exposure_bleed_size_exponent": ("abs", 0.30),
     "exposure_min": ("rel", 0.30),
 }
 
@@ -102,7 +101,8 @@ def test_moments_match_the_sensor():
                          dot_position=tgt.centre[None], dot_gain=jnp.zeros((1, 3, 2)), dot_rms=jnp.zeros(1),
                          dot_alt=tgt.centre[None], dot_gap=jnp.ones(1), dot_gap_gain=jnp.zeros(1),
                          shadow_scale=jnp.zeros(1),
-                         detected=jnp.ones(1), err=jnp.zeros((1, 3)))
+                         detected=jnp.ones(1), err=jnp.zeros((1, 3)),
+                         dot_offset_gain=jnp.zeros((1, 3)), dot_alt_offset_gain=jnp.zeros((1, 3)))
     mo = K.image_moments(params, batch)
     sd = np.asarray(mo.sigma[0])
     # Sampling: 4000 draws give the mean to sd/63 and the std to ~1.1 %; 5 sigma / 5 %.
@@ -150,6 +150,11 @@ def test_calibration_recovers_known_parameters(synthetic, tmp_path):
         want, got = getattr(TRUE, name), getattr(res.params, name)
         err = abs(got - want) / want if kind == "rel" else abs(got - want)
         assert err <= tol, f"{name}: fitted {got:.4g}, true {want:.4g} ({kind} error {err:.3g} > {tol})"
+    # Each checked parameter starts outside its tolerance: the check is the fit's work.
+    started = K.start_params(N.NoiseModelParams(), names)
+    for name, (kind, tol) in TOLERANCES.items():
+        want, s0 = getattr(TRUE, name), getattr(started, name)
+        assert (abs(s0 - want) / want if kind == "rel" else abs(s0 - want)) > tol, f"{name} starts within {tol}"
     # Unfitted parameters keep the start values; the file is the loader's format.
     assert res.params.angle_sigma_deg == N.NoiseModelParams().angle_sigma_deg
     loaded = N.NoiseModelParams.load_json(out)

@@ -137,8 +137,7 @@ def test_badly_fabricated_target_is_rejected():
     assert float(np.mean(np.asarray(obs.detected))) < 0.05
 
 
-@pytest.mark.parametrize("with_dots", [False, True])
-def test_dot_model_off_leaves_the_target_level_model_unchanged(with_dots):
+def test_dot_model_off_leaves_the_target_level_model_unchanged():
     """dot_model = 0: passing dot offsets changes nothing in the observation."""
     p, u, v, n, dots, mask = random_views(1, seed=8)[0]
     params = N.NoiseModelParams()
@@ -146,8 +145,8 @@ def test_dot_model_off_leaves_the_target_level_model_unchanged(with_dots):
     tgt = _target(p, u, v, n)
     intr = cam.intrinsics("12mm")
     ref = N.observe(params, key, ORIGIN, EYE, tgt, 1.0, intr)
-    kw = {"dot_offsets": jnp.asarray(dots, jnp.float32), "mask_shift": jnp.asarray(mask, jnp.float32)} if with_dots else {}
-    got = N.observe(params, key, ORIGIN, EYE, tgt, 1.0, intr, **kw)
+    got = N.observe(params, key, ORIGIN, EYE, tgt, 1.0, intr, dot_offsets=jnp.asarray(dots, jnp.float32),
+                    mask_shift=jnp.asarray(mask, jnp.float32))
     for a, b in zip(ref, got):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
@@ -200,7 +199,7 @@ def test_exposure_matches_the_rendered_lights(plan):
     """
     from asal_batch.validate import InstallShooter
 
-    ref = float(N._dot_radiance(jnp.array([0.0, 0.0, N.LIGHT_REF_RANGE]), jnp.array([0.0, 0.0, -1.0]), 1.0))
+    ref = float(N.reference_radiance())
     f = C.focal_px("12mm")
     yy, xx = np.mgrid[0:C.IMAGE_HEIGHT_PX, 0:C.IMAGE_WIDTH_PX]
     ratios = []

@@ -236,8 +236,8 @@ class ImageBatch(NamedTuple):
     shadow_scale: jnp.ndarray
     detected: jnp.ndarray
     err: jnp.ndarray
-    dot_offset_gain: jnp.ndarray | None = None
-    dot_alt_offset_gain: jnp.ndarray | None = None
+    dot_offset_gain: jnp.ndarray
+    dot_alt_offset_gain: jnp.ndarray
 
 
 class Moments(NamedTuple):
@@ -276,6 +276,15 @@ class Moments(NamedTuple):
         """Per-axis std over both IPPE branches (n, 3) [m] (outliers excluded)."""
         q = self.p_alt[:, None]
         return jnp.sqrt(self.sigma**2 + q * (1.0 - q) * (self.mean_alt - self.mean) ** 2)
+
+    def predictive_sigma(self, outlier_scale):
+        """Per-axis std of the predicted error (n, 3) [m]: both branches and the outliers.
+
+        Args:
+            outlier_scale: ``NoiseModelParams.outlier_scale`` (an outlier's noise multiplier).
+        """
+        pi = self.p_outlier[:, None]
+        return self.mixture_sigma() * jnp.sqrt(1.0 - pi + pi * outlier_scale**2)
 
 
 @dataclasses.dataclass
@@ -368,19 +377,17 @@ def _dot_geometry(p, u, v, dots, mask):
 
     def one(p, u, v, d, m):
         img = N.dot_image_points(p, u, v, d, m)
-        ta, ea, tb, eb = N.planar_pose_branches(img)
-        first = ea <= eb
         gap_fn = lambda q: jnp.abs(jnp.subtract(*N.planar_pose_branches(q)[1::2]))  # noqa: E731
         grad = jax.grad(gap_fn)(img)
 
-        # Both branches' positions as the dots' apparent plane moves back
-        # (dot_plane_offset_m), differentiated at 0.
+        # Both branches, and their positions' derivative as the dots' apparent
+        # plane moves back (dot_plane_offset_m), at offset 0.
         def branches(offset):
-            c = N.apparent_dot_centre(N.NoiseModelParams(dot_plane_offset_m=offset), p, u, v)
-            a, _, b, _ = N.planar_pose_branches(N.dot_image_points(c, u, v, d, m))
-            return a, b
+            c = N.apparent_dot_centre(offset, p, u, v)
+            return N.planar_pose_branches(N.dot_image_points(c, u, v, d, m))
 
-        _, (da, db) = jax.jvp(branches, (jnp.zeros((), p.dtype),), (jnp.ones((), p.dtype),))
+        (ta, ea, tb, eb), (da, _, db, _) = jax.jvp(branches, (jnp.zeros((), p.dtype),), (jnp.ones((), p.dtype),))
+        first = ea <= eb
         return (jnp.where(first, ta, tb), N.dot_pose_sensitivity(img), jnp.minimum(ea, eb),
                 jnp.where(first, tb, ta), jnp.abs(ea - eb), jnp.sqrt(jnp.sum(grad * grad)),
                 jnp.where(first, da, db), jnp.where(first, db, da))
@@ -469,13 +476,10 @@ def image_moments(params: N.NoiseModelParams, batch: ImageBatch, use_shape: bool
         The :class:`Moments`.
     """
     one = functools.partial(_one_image, use_shape=use_shape)
-    zeros = jnp.zeros_like(batch.dot_position)
-    off = zeros if batch.dot_offset_gain is None else batch.dot_offset_gain
-    off_alt = zeros if batch.dot_alt_offset_gain is None else batch.dot_alt_offset_gain
     out = jax.vmap(one, in_axes=(None,) + (0,) * 17)(
         params, batch.p, batch.u, batch.v, batch.n, batch.intensity, batch.intr, batch.fab_bias,
         batch.fab_shape, batch.dot_position, batch.dot_gain, batch.dot_rms, batch.dot_alt, batch.dot_gap,
-        batch.dot_gap_gain, batch.shadow_scale, off, off_alt)
+        batch.dot_gap_gain, batch.shadow_scale, batch.dot_offset_gain, batch.dot_alt_offset_gain)
     return Moments(*out)
 
 
@@ -792,7 +796,8 @@ SHAPE_PARAMETERS = ("fab_scale_gain", "fab_aniso_gain", "fab_fit_limit_px", "fab
 
 def calibrate(table, out_json: str | os.PathLike | None = None, start: N.NoiseModelParams | None = None,
               names: Sequence[str] | None = None, steps: int = 1500,
-              learning_rate: float = 0.05, use_shape: bool = True, dot_model: bool = False) -> CalibrationResult:
+              learning_rate: float = 0.05, use_shape: bool = True, dot_model: bool = False,
+              batch: ImageBatch | None = None) -> CalibrationResult:
     """Calibrate the statistical camera model on a table of rendered-image results.
 
     Args:
@@ -818,6 +823,8 @@ def calibrate(table, out_json: str | os.PathLike | None = None, start: N.NoiseMo
             (:data:`DOT_TAIL_PARAMETERS`); the rejection limit starts at
             the pipeline's 1.5 px, and the exposure is the housing lamps'
             lighting of each dot (``exposure_model`` = 1).
+        batch: ``batch_from_table(table)`` if already built (it solves every
+            image's planar pose; two fits of one table can share it).
 
     Returns:
         The :class:`CalibrationResult` (``params`` is the new parameter set).
@@ -852,7 +859,7 @@ def calibrate(table, out_json: str | os.PathLike | None = None, start: N.NoiseMo
         names = [nm for nm in names if nm not in SHAPE_PARAMETERS]
         for nm in SHAPE_PARAMETERS:
             reasons[nm] = "kept: acts only through fab_shape (fit without it)"
-    res = fit(batch_from_table(table), start, names, steps=steps, learning_rate=learning_rate,
+    res = fit(batch_from_table(table) if batch is None else batch, start, names, steps=steps, learning_rate=learning_rate,
               use_shape=use_shape)
     res.reasons = reasons
     if out_json is not None:

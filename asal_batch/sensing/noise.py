@@ -97,8 +97,8 @@ _FAB_NOISE_STREAM = 0x66616230
 _FAB_FIT_STREAM = 0x66616231
 #: Logistic width in log exposure of the onset of saturated-image outliers
 #: (``dot_saturated_outlier_prob``). choice: 0.02. The renders' onset is sharp:
-#: of the fit images whose brightest dot is at 0.85-0.95 of the exposure where
-#: outliers start, none is a 5-sigma outlier; from 0.95 to 1.0, 17 % are.
+#: of the 651 fit images whose brightest dot's exposure is 0.85-0.95 none is a
+#: 5-sigma centroid outlier; of those at 0.95-1.0, 17 % are.
 DOT_OUTLIER_WIDTH = 0.02
 #: fold_in constants of the dot-level model's draws.
 _DOT_NOISE_STREAM = 0x646F7430
@@ -244,7 +244,8 @@ class NoiseModelParams:
             12 mm lens at the VAP. Bloom of a given exposure reaches a fixed
             number of pixels, so dots imaged smaller (farther, or a shorter
             lens) merge at a lower exposure. choice: 0.0, the threshold as
-            before (renders: about 0.16).
+            before (``studies/noise_params_calibrated.json`` has the value
+            fitted on the renders).
         dot_model: 1.0 selects the dot-level position model, 0.0 (the
             default) the target-level one above. The dot-level model projects
             each fabricated dot (``dot_offsets``, ``mask_shift`` given to
@@ -261,8 +262,9 @@ class NoiseModelParams:
             ``asal-batch validate`` sets it.
         dot_sigma_px: Centroid noise of one dot per image axis [px] at
             exposure 1 and the 12 mm lens at the VAP (dot-level model).
-            choice: 0.05 px (renders: 0.02 to 0.08 px: the blobs span
-            hundreds of pixels and the CCD noise averages out).
+            choice: 0.05 px, a few hundredths of a pixel: the blobs span
+            hundreds of pixels and the CCD noise averages out (the calibrated
+            file has the value fitted on the renders).
         dot_sigma_exposure_exponent: ``dot_sigma_px`` is multiplied by
             ``E^k`` (``E`` the exposure of :func:`log_exposure`). choice: 0.0.
         dot_sigma_scale_exponent: ``dot_sigma_px`` is multiplied by
@@ -273,7 +275,7 @@ class NoiseModelParams:
             dot_saturation_exposure) / dot_saturation_width)`` (``E_peak`` the
             brightest dot's exposure): a clipped dot's
             centroid comes from the edge of its plateau, not its intensity
-            profile. choice: 0.0 (renders: about 1.7 px above E = 1.9).
+            profile. choice: 0.0.
         dot_saturation_exposure: Exposure at which that noise is half on.
             choice: 1.0.
         dot_saturation_width: Logistic width of that onset in log exposure.
@@ -290,7 +292,8 @@ class NoiseModelParams:
             centroids, which scales the pattern about the point of the target
             nearest the lights. That reads as a small range error and a
             lateral one towards that point, growing at close range. choice:
-            0.0 (renders: about 5e-5 m, the size of the 0.003 in relief).
+            0.0 (the renders give about 6e-5 m, the size of the 0.003 in
+            relief).
         dot_saturated_outlier_prob: Extra probability, for over-exposed
             images, that the centroids are outliers (noise times
             ``outlier_scale``): where the plateau of a clipped dot starts to
@@ -308,8 +311,9 @@ class NoiseModelParams:
             lights of :mod:`asal_batch.constants`): the dimmest dot sets
             whether the target is lit, the closest pair of dots whether it
             bleeds (both must bloom across their gap), the brightest dot the
-            saturated-dot terms and the centre the centroid noise. A target off the lights' axis is lit unevenly,
-            so its two sides bleed at different ranges. A float, like
+            saturated-dot terms and the centre the centroid noise. A target
+            off the lights' axis is lit unevenly, so its two sides bleed at
+            different ranges. A float, like
             ``dot_model``. choice: 0.0 (runs as before); the calibrated file
             sets 1.
     """
@@ -613,6 +617,17 @@ def _dot_radiance(q, n_t, intensity):
     return jnp.asarray(intensity, q.dtype) * housing + room
 
 
+def _normal_towards_camera(centre_c, u_c, v_c):
+    """The target normal ``u x v`` oriented towards the camera (at the camera-frame origin)."""
+    n = jnp.cross(u_c, v_c)
+    return jnp.where(jnp.dot(n, centre_c) > 0.0, -n, n)
+
+
+def reference_radiance(dtype=jnp.float32):
+    """Radiance of exposure 1: a dot facing the camera on its axis at the VAP range, intensity 1."""
+    return _dot_radiance(jnp.array([0.0, 0.0, LIGHT_REF_RANGE], dtype), jnp.array([0.0, 0.0, -1.0], dtype), 1.0)
+
+
 def dot_log_exposures(centre_c, u_c, v_c, intensity):
     """log exposure of each dot under the housing and room lights (``exposure_model`` = 1).
 
@@ -631,11 +646,10 @@ def dot_log_exposures(centre_c, u_c, v_c, intensity):
     centre_c = jnp.asarray(centre_c)
     dtype = centre_c.dtype
     u_c, v_c = jnp.asarray(u_c, dtype), jnp.asarray(v_c, dtype)
-    n = jnp.cross(u_c, v_c)
-    n_t = jnp.where(jnp.dot(n, centre_c) > 0.0, -n, n)
+    n_t = _normal_towards_camera(centre_c, u_c, v_c)
     uv = jnp.asarray(DOT_UV, dtype)
     q = centre_c + uv[:, 0:1] * u_c + uv[:, 1:2] * v_c
-    ref = _dot_radiance(jnp.array([0.0, 0.0, LIGHT_REF_RANGE], dtype), jnp.array([0.0, 0.0, -1.0], dtype), 1.0)
+    ref = reference_radiance(dtype)
     tiny = _tiny(centre_c)
     log_dots = jnp.log(jnp.maximum(_dot_radiance(q, jnp.broadcast_to(n_t, q.shape), intensity), tiny) / ref)
     log_centre = jnp.log(jnp.maximum(_dot_radiance(centre_c, n_t, intensity), tiny) / ref)
@@ -659,12 +673,15 @@ def exposure_terms(params: NoiseModelParams, centre_c, u_c, v_c, intensity):
         ``exposure_model`` = 0 all four are :func:`log_exposure` of the centre.
     """
     simple = log_exposure(params, centre_c, intensity)
-    log_dots, log_centre = dot_log_exposures(centre_c, u_c, v_c, intensity)
-    use = params.exposure_model > 0.5
-    lit = jnp.min(log_dots)
-    bleed = jnp.minimum(log_dots[BLEED_PAIR[0]], log_dots[BLEED_PAIR[1]])
-    peak = jnp.max(log_dots)
-    return Exposures(*(jnp.where(use, x, simple) for x in (log_centre, lit, bleed, peak)))
+
+    def housing(_):
+        log_dots, log_centre = dot_log_exposures(centre_c, u_c, v_c, intensity)
+        bleed = jnp.minimum(log_dots[BLEED_PAIR[0]], log_dots[BLEED_PAIR[1]])
+        return Exposures(log_centre, jnp.min(log_dots), bleed, jnp.max(log_dots))
+
+    # lax.cond: the per-dot lighting is not computed for exposure_model = 0.
+    return jax.lax.cond(params.exposure_model > 0.5, housing, lambda _: Exposures(simple, simple, simple, simple),
+                        None)
 
 
 class Exposures(NamedTuple):
@@ -1040,23 +1057,23 @@ def dot_outlier_probability(params: NoiseModelParams, log_e):
     return jnp.clip(p, 0.0, 1.0)
 
 
-def apparent_dot_centre(params: NoiseModelParams, centre_c, u_c, v_c):
+def apparent_dot_centre(offset, centre_c, u_c, v_c):
     """Centre of the dots' apparent plane (:attr:`NoiseModelParams.dot_plane_offset_m`).
 
     Args:
-        params: Model parameters.
+        offset: How far the apparent plane lies behind the dots, away from
+            the camera [m] (``params.dot_plane_offset_m``).
         centre_c: Target centre in the camera frame (3,) [m].
         u_c: Target u axis in the camera frame (3,).
         v_c: Target v axis in the camera frame (3,).
 
     Returns:
-        The centre moved ``dot_plane_offset_m`` along the target normal, away
-        from the camera (3,) [m].
+        The centre moved ``offset`` along the target normal, away from the
+        camera (3,) [m].
     """
     centre_c = jnp.asarray(centre_c)
-    n = jnp.cross(jnp.asarray(u_c, centre_c.dtype), jnp.asarray(v_c, centre_c.dtype))
-    away = jnp.where(jnp.dot(n, centre_c) < 0.0, -n, n)
-    return centre_c + params.dot_plane_offset_m * away
+    towards = _normal_towards_camera(centre_c, jnp.asarray(u_c, centre_c.dtype), jnp.asarray(v_c, centre_c.dtype))
+    return centre_c - offset * towards
 
 
 def dot_pose_sensitivity(img):
@@ -1111,7 +1128,8 @@ def dot_level_position(params: NoiseModelParams, key, centre_c, u_c, v_c, dot_of
         pipeline would keep the fit (its reprojection error drawn against
         ``fab_fit_limit_px``).
     """
-    img = dot_image_points(apparent_dot_centre(params, centre_c, u_c, v_c), u_c, v_c, dot_offsets, mask_shift)
+    img = dot_image_points(apparent_dot_centre(params.dot_plane_offset_m, centre_c, u_c, v_c), u_c, v_c,
+                           dot_offsets, mask_shift)
     dtype = img.dtype
     log_e_peak = log_e if log_e_peak is None else log_e_peak
     sig = dot_sigma(params, log_e, log_image_scale(centre_c, f_px), log_e_peak) / f_px  # (x, y)
@@ -1333,15 +1351,17 @@ def observe(
         p_fit = fit_probability(params, shape[2], depth, intr.f_px)
         fit_ok = jax.random.uniform(jax.random.fold_in(key, _FAB_FIT_STREAM), dtype=dtype) < p_fit
         detected = detected & fit_ok
-    # Dot-level model: computed always and selected by the (traced) flag, so a
-    # parameter set can switch it without a new trace; with dot_model = 0 the
-    # outputs above are untouched.
-    pos_d, sigma_d, fit_d = dot_level_position(params, key, centre_c, u_c, v_c, dot_offsets, mask_shift, log_e,
-                                               intr.f_px, expo.peak)
-    use_dots = params.dot_model > 0.5
-    position = jnp.where(use_dots, pos_d + vector_to_camera(shadow_w, cam_rot), position)
-    position_sigma = jnp.where(use_dots, sigma_d, position_sigma)
-    detected = jnp.where(use_dots, detected_optics & fit_d, detected)
+    # Dot-level model: switched by the (traced) flag, so a parameter set can
+    # switch it without a new trace. A lax.cond, so that with dot_model = 0 its
+    # planar-pose solve is not run at all (under a vmap over parameter sets it
+    # becomes a select of both); the outputs above are then untouched.
+    def dot_level(_):
+        pos_d, sigma_d, fit_d = dot_level_position(params, key, centre_c, u_c, v_c, dot_offsets, mask_shift,
+                                                   log_e, intr.f_px, expo.peak)
+        return pos_d + vector_to_camera(shadow_w, cam_rot), sigma_d, detected_optics & fit_d
+
+    position, position_sigma, detected = jax.lax.cond(
+        params.dot_model > 0.5, dot_level, lambda _: (position, position_sigma, detected), None)
 
     # -- angles ---------------------------------------------------------------
     true_angles = target_angles(n_c, u_c)
