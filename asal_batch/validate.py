@@ -308,7 +308,6 @@ class InstallShooter:
             List of :class:`~asal_batch.sensing.pipeline.ExpectedTarget`, the
             own receptacle named ``"own"``.
         """
-        import mujoco
 
         truss = self.plan.truss
         strut = self.scene.install.strut
