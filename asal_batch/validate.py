@@ -866,6 +866,23 @@ def _summary_md(summ: dict) -> str:
     return "\n".join(lines)
 
 
+def _spread_stage_md(res) -> str:
+    """The calibration's spread stage, in a paragraph (or why it did not run)."""
+    if res.spread_weight <= 0.0:
+        why = ("switched off (`spread_weight` 0)" if np.isfinite(res.spread_start)
+               else "not run (no cells with enough poses of the own target)")
+        return f"Spread stage: {why}; spread loss at the end {res.spread_end:.4f}."
+    return (f"Then a spread stage (`calibrate.refine_spread`): the centroid-noise and outlier parameters "
+            f"({', '.join(f'`{n}`' for n in res.spread_names)}) refined on the mean NLL plus "
+            f"{res.spread_weight:g} x the spread loss, the mean over the fit cells and axes of the squared log "
+            f"ratio of the model's error spread to the pipeline's (the weight is cross-validated over the fit "
+            f"ranges, see `calibrate.SPREAD_WEIGHT`). Spread loss: {res.spread_start:.4f} at the start, "
+            f"{res.spread_ml:.4f} after maximum likelihood, {res.spread_end:.4f} at the end; mean NLL per image "
+            f"{res.nll_ml:.4f} after maximum likelihood, {res.nll_end:.4f} at the end. The renders' centroid "
+            "errors are deterministic pose-by-pose rendering errors, not Gaussian sensor noise, so the "
+            "likelihood alone does not reproduce the cells' spreads.")
+
+
 def _calibration_md(res, acc_cal, acc_def, acc_fit, images, res_ns, acc_ns) -> str:
     from asal_batch.sensing.noise import NoiseModelParams
 
@@ -875,7 +892,7 @@ def _calibration_md(res, acc_cal, acc_def, acc_fit, images, res_ns, acc_ns) -> s
     out = ["# Calibration of the statistical camera model", "",
            ("Maximum likelihood (optax Adam on the mean negative log-likelihood per image; the likelihood is "
            "documented in `asal_batch/sensing/calibrate.py`) on the *fit* part of the grid, checked on the "
-           "*held-out* part."), "",
+           "*held-out* part."), "", _spread_stage_md(res), "",
            (f"- fit ranges [in]: {', '.join(f'{r:g}' for r in fit_r)}; held-out ranges [in]: "
            f"{', '.join(f'{r:g}' for r in held_r)} (every lighting, fabrication, lens and side at each)."),
            (f"- images in the fit: {res.n_images} ({res.n_detected} with a pose of the own target); "
@@ -994,7 +1011,7 @@ def matched_comparison_section(out_dir, quick: bool, seed: int, plan=None, progr
 # ---------------------------------------------------------------------------
 def run_validation(out_dir, quick: bool = False, seed: int = 0, progress: bool = True,
                    images_per_cell: int | None = None, grid: str | None = None, steps: int = 1500,
-                   plan=None, matched: bool | None = None) -> dict:
+                   plan=None, matched: bool | None = None, spread_weight: float | None = None) -> dict:
     """Run the validation study and write its report.
 
     Args:
@@ -1009,6 +1026,9 @@ def run_validation(out_dir, quick: bool = False, seed: int = 0, progress: bool =
         plan: Assembly plan (the default plan if None).
         matched: Run the matched-episode hook (``asal_batch.vision_episode``);
             None: run it except on the ``"tiny"`` grid (tests).
+        spread_weight: Weight of the calibration's spread stage
+            (:func:`asal_batch.sensing.calibrate.calibrate`); None: its default,
+            0: maximum likelihood only.
 
     Returns:
         Dict with ``out_dir``, ``files`` (written, relative), ``n_images``,
@@ -1044,16 +1064,17 @@ def run_validation(out_dir, quick: bool = False, seed: int = 0, progress: bool =
     header = (f"Grid `{preset}`: {len(cells_grid)} cells x {n_per} poses ({n_held} per held-out cell) x "
               f"camera sides = {len(images)} rendered images of install {DEFAULT_INSTALL}, seed {seed}.")
     return _analyse(images, out, wall, load_start, header, steps=steps, matched=matched,
-                    quick=preset != "full", seed=seed, plan=plan, progress=progress)
+                    quick=preset != "full", seed=seed, plan=plan, progress=progress, spread_weight=spread_weight)
 
 
-def reanalyse(images_csv, out_dir, steps: int = 1500) -> dict:
+def reanalyse(images_csv, out_dir, steps: int = 1500, spread_weight: float | None = None) -> dict:
     """Calibrate and report again from a saved ``images.csv``, without rendering.
 
     Args:
         images_csv: ``images.csv`` of an earlier :func:`run_validation`.
         out_dir: Report folder (may be the same).
         steps: Adam steps.
+        spread_weight: As :func:`run_validation`.
 
     Returns:
         As :func:`run_validation` (``images_per_s`` from the saved per-image times).
@@ -1069,11 +1090,13 @@ def reanalyse(images_csv, out_dir, steps: int = 1500) -> dict:
     wall = float(images[["t_render_s", "t_ccd_s", "t_pipeline_s"]].to_numpy().sum())
     header = (f"Re-analysis of `{images_csv}`: {len(images)} rendered images (render time: the sum of the "
               "saved per-image times).")
-    return _analyse(images, out, wall, "-", header, steps=steps, matched=False, quick=True, seed=0)
+    return _analyse(images, out, wall, "-", header, steps=steps, matched=False, quick=True, seed=0,
+                    spread_weight=spread_weight)
 
 
 def _analyse(images, out: Path, wall: float, load_start: str, header: str, steps: int, matched: bool,
-             quick: bool, seed: int, plan=None, progress: bool = False) -> dict:
+             quick: bool, seed: int, plan=None, progress: bool = False,
+             spread_weight: float | None = None) -> dict:
     """Calibrate on the fit part, predict, summarise, check, plot and write the report."""
     from asal_batch.sensing import calibrate as K
     from asal_batch.sensing.noise import NoiseModelParams
@@ -1084,7 +1107,8 @@ def _analyse(images, out: Path, wall: float, load_start: str, header: str, steps
     # is the calibrated model; the target-level model with its fabrication
     # shape terms is fitted beside it for comparison.
     fit_batch = K.batch_from_table(fit_rows)  # shared by both fits
-    res = K.calibrate(fit_rows, out / "noise_params.json", steps=steps, dot_model=True, batch=fit_batch)
+    res = K.calibrate(fit_rows, out / "noise_params.json", steps=steps, dot_model=True, batch=fit_batch,
+                      spread_weight=spread_weight)
     res_ns = K.calibrate(fit_rows, out / "noise_params_target.json", steps=steps, use_shape=True,
                          batch=fit_batch)
     t_cal = time.perf_counter() - t_stage
@@ -1166,6 +1190,9 @@ def add_validate_arguments(p) -> None:
     p.add_argument("--images-per-cell", metavar="N", type=int, default=None,
                    help=f"perturbed poses per cell (default {GRIDS['full']['images']}, "
                         f"{GRIDS['quick']['images']} with --quick)")
+    p.add_argument("--spread-weight", metavar="W", type=float, default=None,
+                   help="weight of the calibration's spread stage (default: the cross-validated "
+                        "asal_batch.sensing.calibrate.SPREAD_WEIGHT; 0: maximum likelihood only)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -1173,9 +1200,11 @@ def run_validate(args) -> int:
     """Run ``asal-batch validate``; prints the acceptance summary, returns 0."""
     if args.images_per_cell is not None and args.images_per_cell < 1:
         raise ValueError(f"--images-per-cell must be >= 1, got {args.images_per_cell}")
+    if args.spread_weight is not None and args.spread_weight < 0:
+        raise ValueError(f"--spread-weight must be >= 0, got {args.spread_weight}")
     t0 = time.perf_counter()
     res = run_validation(args.out, quick=args.quick, seed=args.seed, progress=not args.no_progress,
-                         images_per_cell=args.images_per_cell)
+                         images_per_cell=args.images_per_cell, spread_weight=args.spread_weight)
     print(f"validation: {res['n_images']} images ({res['images_per_s']:.2f} images/s), "
           f"{time.perf_counter() - t0:.0f} s; report in {res['out_dir']}")
     for k, (p, n) in res["acceptance"].items():

@@ -17,6 +17,11 @@ the validation report (asal_batch.validate).
   unchanged.
 * On a tiny rendered grid (3 poses x 3 ranges x 2 cameras, 640 x 480), the
   calibration runs and lowers the likelihood, and the report writes every file.
+* The spread stage: its loss is the per-cell spread mismatch the report
+  shows; on a synthetic grid whose errors carry a tail the model cannot
+  represent (4 % of the poses with 15x noise, seed 5) it at least halves the
+  mismatch the likelihood leaves while keeping 90 % of its gain, and the
+  cross-validation over ranges prefers it to the likelihood alone.
 """
 
 from __future__ import annotations
@@ -217,9 +222,84 @@ def test_dot_level_calibration_recovers_known_parameters():
     table = K.synthetic_table(TRUE_DOT, [12.0, 9.0, 7.0, 5.75], [0.3, 1.0, 2.5], [0.0, 0.01], 30, seed=11)
     start = N.NoiseModelParams(fab_fit_limit_px=1.5, fab_fit_width=0.05, exposure_bleed_width=0.05,
                                exposure_min=0.2)
-    res = K.calibrate(table, start=start, names=list(DOT_TOLERANCES), steps=800, dot_model=True)
+    # The maximum-likelihood stage alone: in cells of 30 poses a 5 % tail is
+    # mostly absent, and the spread stage matches the sample spreads it sees
+    # (it fits outlier_prob 0.026 here), not the population's.
+    res = K.calibrate(table, start=start, names=list(DOT_TOLERANCES), steps=800, dot_model=True,
+                      spread_weight=0.0)
     assert res.params.dot_model == 1.0 and res.params.exposure_model == 1.0
     for name, (kind, tol) in DOT_TOLERANCES.items():
         want, got = getattr(TRUE_DOT, name), getattr(res.params, name)
         err = abs(got - want) / want if kind == "rel" else abs(got - want)
         assert err <= tol, f"{name}: fitted {got:.4g}, true {want:.4g} ({kind} error {err:.3g} > {tol})"
+
+
+#: The centroid-noise parameters the spread tests fit.
+SPREAD_TEST_NAMES = ["dot_sigma_px", "outlier_prob", "dot_plane_offset_m"]
+
+
+@pytest.fixture(scope="module")
+def heavy_tail():
+    """480 images drawn from TRUE_DOT (seed 5); 4 % of the detected poses get an extra 15x-noise error."""
+    table = K.synthetic_table(TRUE_DOT.replace(outlier_prob=0.0), [12.0, 7.0], [0.3, 1.0], [0.0, 0.01], 60,
+                              seed=5)
+    mo = K.image_moments(TRUE_DOT, K.batch_from_table(table))
+    sigma = np.asarray(mo.sigma, float)
+    rng = np.random.default_rng(5)
+    det = table["detected"].to_numpy(bool)
+    hit = det & (rng.random(len(table)) < 0.04)
+    extra = rng.normal(size=(len(table), 3)) * 15.0 * sigma * hit[:, None]
+    for j, ax in enumerate("xyz"):
+        table[f"est_{ax}_m"] = table[f"est_{ax}_m"] + extra[:, j]
+    return table
+
+
+def test_spread_loss_is_the_cell_spread_mismatch(heavy_tail):
+    """spread_loss equals the mean squared log ratio of model to pipeline sd, cell by cell, computed directly."""
+    table = heavy_tail
+    batch = K.batch_from_table(table)
+    groups = K.spread_groups(table, batch)
+    mo = K.image_moments(TRUE_DOT, batch)
+    ps = np.asarray(mo.predictive_sigma(TRUE_DOT.outlier_scale), float)
+    mean = np.asarray(mo.mixture_mean(), float)
+    err = np.asarray(batch.err, float)
+    det = table["detected"].to_numpy(bool)
+    sq = []
+    for idx in table[det].groupby(["cell", "side"]).indices.values():
+        rows = np.flatnonzero(det)[idx]
+        if len(rows) < K.SPREAD_MIN_IMAGES:
+            continue
+        model = np.sqrt(np.mean(ps[rows] ** 2, axis=0) + mean[rows].var(axis=0))
+        sq.append(np.log(model / err[rows].std(axis=0, ddof=1)) ** 2)
+    assert len(sq) == int(np.sum(np.asarray(groups.use))) >= 6
+    want = float(np.mean(sq))
+    got = float(K.spread_loss(TRUE_DOT, batch, groups))
+    assert got == pytest.approx(want, rel=1e-3), (got, want)
+    assert K.spread_groups(table.drop(columns=["cell"])) is None
+
+
+def test_spread_stage_matches_the_cell_spreads(heavy_tail):
+    """After maximum likelihood, the spread stage at least halves the spread loss (seen: 0.205 -> 0.079)."""
+    start = TRUE_DOT.replace(dot_sigma_px=0.05, outlier_prob=0.01, dot_plane_offset_m=0.0)
+    res = K.calibrate(heavy_tail, start=start, names=SPREAD_TEST_NAMES, steps=400, dot_model=True)
+    assert res.spread_weight == K.SPREAD_WEIGHT
+    assert set(res.spread_names) == {"dot_sigma_px", "outlier_prob"}
+    assert res.spread_end < 0.5 * res.spread_ml, (res.spread_ml, res.spread_end)
+    # It keeps at least 90 % of the likelihood's gain over the start (seen: 97 %).
+    assert res.nll_start - res.nll_end >= 0.9 * (res.nll_start - res.nll_ml), (res.nll_start, res.nll_ml, res.nll_end)
+    ml = K.calibrate(heavy_tail, start=start, names=SPREAD_TEST_NAMES, steps=400, dot_model=True, spread_weight=0)
+    assert ml.spread_weight == 0.0 and ml.nll_ml == ml.nll_end
+    assert ml.spread_end == pytest.approx(res.spread_ml, rel=1e-4)
+    with pytest.raises(ValueError, match="spread_weight"):
+        K.calibrate(heavy_tail, names=SPREAD_TEST_NAMES, dot_model=True, spread_weight=-1.0)
+
+
+def test_cross_validation_prefers_the_spread_stage(heavy_tail):
+    """Leaving each range out in turn, weight 30 predicts the left-out cells' spreads better than weight 0."""
+    start = TRUE_DOT.replace(dot_sigma_px=0.05, outlier_prob=0.01, dot_plane_offset_m=0.0)
+    cv = K.cross_validate_spread_weight(heavy_tail, [0.0, 30.0], steps=300, start=start)
+    assert list(cv["weight"]) == [0.0, 30.0] and (cv["n"] > 0).all()
+    loss = dict(zip(cv["weight"], cv["cv_spread_loss"]))
+    assert loss[30.0] < 0.7 * loss[0.0], loss
+    with pytest.raises(ValueError, match="two values"):
+        K.cross_validate_spread_weight(heavy_tail[heavy_tail["range_in"] == 12.0], [0.0])

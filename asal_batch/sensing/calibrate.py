@@ -82,6 +82,19 @@ are, the outlier probabilities as logits, a length of a fraction of a
 millimetre (``dot_plane_offset_m``) in millimetres. Parameters whose default switches a
 term off (a gain of 0, a rejection limit of 1e6 px) start from a value where
 the likelihood has a gradient (:data:`FIT_START`).
+
+Spread stage (dot-level model, tables with cells): the likelihood's Gaussian
+core with a 5x tail is only an approximation of the rendered centroid errors,
+and under it the maximum-likelihood noise terms need not reproduce each
+cell's error spread, which is what the batch runs' tolerance margins depend
+on. A second Adam stage therefore refines the noise and outlier parameters
+(:data:`SPREAD_PARAMETERS`) on ``NLL + w * L_spread`` with ``L_spread`` the
+mean over cells ``c`` and axes ``k`` of ``(log sd_ck(theta) - log
+sd_ck(pipeline))^2`` (:func:`spread_loss`; ``sd_ck(theta)`` as the
+validation report computes it) and ``w`` = :data:`SPREAD_WEIGHT`, chosen by
+cross-validation over the fit ranges (:func:`cross_validate_spread_weight`).
+The NLL term keeps the stage on parameters the images make likely; the
+held-out cells stay the check.
 """
 
 from __future__ import annotations
@@ -302,6 +315,14 @@ class CalibrationResult:
         n_detected: Of which with a pose of the own target.
         reasons: Why each parameter was fitted or kept (from
             :func:`identifiable_parameters`, when it chose).
+        nll_ml: Mean NLL per image at the end of the maximum-likelihood
+            stage (``nll_end`` when no spread stage ran).
+        spread_start: Spread loss (:func:`spread_loss`) at the start; NaN
+            without spread groups.
+        spread_ml: Spread loss after the maximum-likelihood stage.
+        spread_end: Spread loss at the end.
+        spread_weight: Weight of the spread term in the last stage (0: none ran).
+        spread_names: Parameters the spread stage refined.
     """
 
     params: N.NoiseModelParams
@@ -313,6 +334,12 @@ class CalibrationResult:
     n_images: int
     n_detected: int
     reasons: dict[str, str] = dataclasses.field(default_factory=dict)
+    nll_ml: float = float("nan")
+    spread_start: float = float("nan")
+    spread_ml: float = float("nan")
+    spread_end: float = float("nan")
+    spread_weight: float = 0.0
+    spread_names: tuple[str, ...] = ()
 
 
 # ---------------------------------------------------------------------------
@@ -506,7 +533,11 @@ def negative_log_likelihood(params: N.NoiseModelParams, batch: ImageBatch, use_s
     """
     if mixture is None:
         mixture = uses_outliers(params)
-    mo = image_moments(params, batch, use_shape)
+    return _nll_of_moments(params, image_moments(params, batch, use_shape), batch, mixture)
+
+
+def _nll_of_moments(params: N.NoiseModelParams, mo: Moments, batch: ImageBatch, mixture: bool) -> jnp.ndarray:
+    """:func:`negative_log_likelihood` from already computed moments."""
     y = batch.detected
     p = jnp.clip(mo.p_detect, P_CLIP, 1.0 - P_CLIP)
     nll_det = -(y * jnp.log(p) + (1.0 - y) * jnp.log1p(-p))
@@ -531,6 +562,138 @@ def negative_log_likelihood(params: N.NoiseModelParams, batch: ImageBatch, use_s
     joint = jnp.where(mo.p_alt > 0.0, joint, log_main)
     nll_pos = -joint * y
     return jnp.mean(nll_det + nll_pos)
+
+
+# ---------------------------------------------------------------------------
+# The spread term: per-cell error spreads the model must reproduce
+# ---------------------------------------------------------------------------
+#: Columns whose values make the groups (cells) of the spread term: a
+#: validation cell and a camera side.
+SPREAD_GROUP_COLUMNS = ("cell", "side")
+#: Fewest poses of the own target a group needs to enter the spread term.
+#: choice: 20, where a sample std is good to about 16 %.
+SPREAD_MIN_IMAGES = 20
+#: Weight of the spread term in the second stage of a dot-level calibration
+#: (objective: mean NLL per image + weight * :func:`spread_loss`). choice:
+#: 30, by leave-one-fit-range-out cross-validation on the rendered grid
+#: (:func:`cross_validate_spread_weight` on the fit part of the rendered
+#: grid, 6048 images at 12, 9 and 5.75 in): the left-out range's mean squared
+#: log spread ratio was 0.0232 with the likelihood alone, 0.0141 at 3, 0.0112
+#: at 10, 0.0102 at 30, 0.0103 at 100 and 0.0123 at 1000 (group-axes within
+#: 20 %: 170, 174, 176, 178, 178, 176 of 195). Why a second stage at all: the
+#: renders' centroid errors are not sensor noise but deterministic,
+#: pose-dependent rendering errors (on perfect targets at 7.5 and 10.5 in,
+#: re-exposing each render 4 times gives the CCD's shot and read noise 0.4 to
+#: 12 % of the estimate's variance, and an exposure without any sensor noise
+#: leaves its pose-to-pose spread within 5 %), so their distribution is not
+#: the Gaussian core plus 5x tail the likelihood assumes, and the
+#: maximum-likelihood noise terms missed the per-cell spreads by up to 49 %
+#: on the perfect targets. The stage matches the sample spreads a cell
+#: shows: where a rare tail is mostly absent from a cell's sample (a 5 %
+#: tail in 30 poses), it trades that tail for the typical spread.
+SPREAD_WEIGHT = 30.0
+#: Parameters the spread stage refines: the centroid noise and the outlier
+#: rates, everything that sets the spread and nothing that sets the mean or
+#: the detection.
+SPREAD_PARAMETERS = ("dot_sigma_px", "dot_sigma_exposure_exponent", "dot_sigma_scale_exponent",
+                     "dot_saturated_sigma_px", "dot_saturation_exposure", "dot_saturated_column_ratio",
+                     "outlier_prob", "dot_saturated_outlier_prob", "dot_outlier_exposure")
+
+
+class SpreadGroups(NamedTuple):
+    """The groups of a table whose per-axis error spreads enter the spread term.
+
+    Attributes:
+        codes: Group of each image of the batch (n,) int; undetected images
+            are in the extra group ``n_groups`` (dropped).
+        counts: Poses of the own target per group (G,).
+        use: Groups with at least :data:`SPREAD_MIN_IMAGES` of them (G,) bool.
+        log_sd: log of the pipeline's per-axis error std (ddof 1) per group
+            (G, 3) [log m] (0 where not used).
+    """
+
+    codes: jnp.ndarray
+    counts: jnp.ndarray
+    use: jnp.ndarray
+    log_sd: jnp.ndarray
+
+
+def spread_groups(table, batch: ImageBatch | None = None, columns: Sequence[str] = SPREAD_GROUP_COLUMNS,
+                  min_images: int = SPREAD_MIN_IMAGES) -> SpreadGroups | None:
+    """Group a table's images into cells for the spread term.
+
+    Args:
+        table: The calibration table (rows in the order of ``batch``).
+        batch: ``batch_from_table(table)`` (built if None).
+        columns: Columns whose values define a group.
+        min_images: Fewest poses of the own target for a group to count.
+
+    Returns:
+        The :class:`SpreadGroups`, or None when the table lacks a grouping
+        column or no group has ``min_images`` poses.
+    """
+    import pandas as pd
+
+    if any(c not in table.columns for c in columns):
+        return None
+    batch = batch_from_table(table) if batch is None else batch
+    det = np.asarray(batch.detected) > 0.5
+    codes, uniq = pd.factorize(pd.Series(list(zip(*(table[c].to_numpy() for c in columns)))))
+    n_groups = len(uniq)
+    codes = np.where(det, codes, n_groups)
+    counts = np.bincount(codes, minlength=n_groups + 1)[:n_groups]
+    use = counts >= max(int(min_images), 2)
+    if not use.any():
+        return None
+    err = np.asarray(batch.err, np.float64)
+    log_sd = np.zeros((n_groups, 3))
+    for g in np.flatnonzero(use):
+        log_sd[g] = np.log(np.maximum(err[codes == g].std(axis=0, ddof=1), 1e-12))
+    return SpreadGroups(jnp.asarray(codes), jnp.asarray(counts, jnp.float32), jnp.asarray(use),
+                        jnp.asarray(log_sd, jnp.float32))
+
+
+def _log_spread_ratios(params: N.NoiseModelParams, mo: Moments, groups: SpreadGroups) -> jnp.ndarray:
+    """log(sd_model / sd_pipeline) per group and camera axis (G, 3) (meaningless where not used)."""
+    n_groups = groups.counts.shape[0]
+    cnt = jnp.maximum(groups.counts, 1.0)[:, None]
+
+    def group_mean(x):
+        return jax.ops.segment_sum(x, groups.codes, n_groups + 1)[:n_groups] / cnt
+
+    # As validate.summarise_cells: mean predicted variance plus the variance
+    # of the predicted means over the group's poses.
+    mean = mo.mixture_mean()
+    var = group_mean(mo.predictive_sigma(params.outlier_scale) ** 2)
+    var = var + jnp.maximum(group_mean(mean**2) - group_mean(mean) ** 2, 0.0)
+    return 0.5 * jnp.log(jnp.maximum(var, N._tiny(var))) - groups.log_sd
+
+
+def _spread_of_moments(params: N.NoiseModelParams, mo: Moments, groups: SpreadGroups) -> jnp.ndarray:
+    """:func:`spread_loss` from already computed moments."""
+    r = _log_spread_ratios(params, mo, groups)
+    return jnp.sum(jnp.where(groups.use[:, None], r**2, 0.0)) / (3.0 * jnp.sum(groups.use))
+
+
+def spread_loss(params: N.NoiseModelParams, batch: ImageBatch, groups: SpreadGroups,
+                use_shape: bool = True) -> jnp.ndarray:
+    """Mean squared log ratio of the model's to the pipeline's error spread.
+
+    Over the used groups and the three camera axes: ``mean (log sd_model -
+    log sd_pipeline)^2``, the model's spread of a group being the square root
+    of its mean predicted variance (both IPPE branches and the outliers) plus
+    the variance of its predicted means, as the validation report computes it.
+
+    Args:
+        params: Model parameters.
+        batch: The images.
+        groups: Their groups (:func:`spread_groups`).
+        use_shape: Apply the fabrication shape terms.
+
+    Returns:
+        Scalar loss.
+    """
+    return _spread_of_moments(params, image_moments(params, batch, use_shape), groups)
 
 
 # ---------------------------------------------------------------------------
@@ -705,8 +868,9 @@ def start_params(start: N.NoiseModelParams, names: Sequence[str]) -> N.NoiseMode
 
 
 def fit(batch: ImageBatch, start: N.NoiseModelParams | None = None, names: Sequence[str] = (),
-        steps: int = 1500, learning_rate: float = 0.05, use_shape: bool = True) -> CalibrationResult:
-    """Fit parameters by maximum likelihood (Adam on the mean NLL).
+        steps: int = 1500, learning_rate: float = 0.05, use_shape: bool = True,
+        spread: SpreadGroups | None = None, spread_weight: float = 0.0) -> CalibrationResult:
+    """Fit parameters by maximum likelihood (Adam on the mean NLL), optionally with the spread term.
 
     Args:
         batch: The images (:func:`batch_from_table`).
@@ -716,6 +880,10 @@ def fit(batch: ImageBatch, start: N.NoiseModelParams | None = None, names: Seque
         steps: Adam steps.
         learning_rate: Peak learning rate (cosine decay to a tenth).
         use_shape: Include the fabrication shape terms.
+        spread: Groups of the spread term (:func:`spread_groups`); None: no
+            spread term (and NaN spread losses in the result).
+        spread_weight: The objective is ``NLL + spread_weight *
+            spread_loss`` (0: maximum likelihood).
 
     Returns:
         The :class:`CalibrationResult`.
@@ -737,7 +905,9 @@ def fit(batch: ImageBatch, start: N.NoiseModelParams | None = None, names: Seque
     n_det = int(np.sum(np.asarray(batch.detected)))
     if not names:
         nll = float(negative_log_likelihood(start, batch, use_shape, mixture))
-        return CalibrationResult(start, start, names, nll, nll, np.zeros(0), n_img, n_det)
+        sp = float(spread_loss(start, batch, spread, use_shape)) if spread is not None else float("nan")
+        return CalibrationResult(start, start, names, nll, nll, np.zeros(0), n_img, n_det, nll_ml=nll,
+                                 spread_start=sp, spread_ml=sp, spread_end=sp)
 
     def build(x):
         vals = {k: jnp.asarray(v, jnp.float32) for k, v in fixed.items()}
@@ -745,8 +915,18 @@ def fit(batch: ImageBatch, start: N.NoiseModelParams | None = None, names: Seque
             vals[nm] = _from_free(nm, x[i])
         return N.NoiseModelParams(**vals)
 
+    with_spread = spread is not None and float(spread_weight) > 0.0
+
+    def terms(x):
+        p = build(x)
+        mo = image_moments(p, batch, use_shape)
+        nll = _nll_of_moments(p, mo, batch, mixture)
+        sp = _spread_of_moments(p, mo, spread) if spread is not None else jnp.full((), jnp.nan)
+        return nll, sp
+
     def loss(x):
-        return negative_log_likelihood(build(x), batch, use_shape, mixture)
+        nll, sp = terms(x)
+        return nll + spread_weight * sp if with_spread else nll
 
     x0 = jnp.asarray([_to_free(nm, float(getattr(start, nm))) for nm in names], jnp.float32)
     sched = optax.cosine_decay_schedule(learning_rate, max(steps, 1), alpha=0.1)
@@ -767,9 +947,13 @@ def fit(batch: ImageBatch, start: N.NoiseModelParams | None = None, names: Seque
     x, hist = run(x0)
     fitted = {nm: float(_from_free(nm, x[i])) for i, nm in enumerate(names)}
     params = start.replace(**fitted)
-    nll = jax.jit(loss)
-    nll0, nll1 = float(nll(x0)), float(nll(x))
-    return CalibrationResult(params, start, names, nll0, nll1, np.asarray(hist), n_img, n_det)
+    evaluate = jax.jit(terms)
+    (nll0, sp0), (nll1, sp1) = [tuple(float(t) for t in evaluate(v)) for v in (x0, x)]
+    return CalibrationResult(params, start, names, nll0, nll1, np.asarray(hist), n_img, n_det,
+                             nll_ml=nll0 if with_spread else nll1, spread_start=sp0,
+                             spread_ml=sp0 if with_spread else sp1, spread_end=sp1,
+                             spread_weight=float(spread_weight) if with_spread else 0.0,
+                             spread_names=names if with_spread else ())
 
 
 #: Parameters of the dot-level model only (``dot_model`` = 1).
@@ -797,7 +981,7 @@ SHAPE_PARAMETERS = ("fab_scale_gain", "fab_aniso_gain", "fab_fit_limit_px", "fab
 def calibrate(table, out_json: str | os.PathLike | None = None, start: N.NoiseModelParams | None = None,
               names: Sequence[str] | None = None, steps: int = 1500,
               learning_rate: float = 0.05, use_shape: bool = True, dot_model: bool = False,
-              batch: ImageBatch | None = None) -> CalibrationResult:
+              batch: ImageBatch | None = None, spread_weight: float | None = None) -> CalibrationResult:
     """Calibrate the statistical camera model on a table of rendered-image results.
 
     Args:
@@ -825,10 +1009,22 @@ def calibrate(table, out_json: str | os.PathLike | None = None, start: N.NoiseMo
             lighting of each dot (``exposure_model`` = 1).
         batch: ``batch_from_table(table)`` if already built (it solves every
             image's planar pose; two fits of one table can share it).
+        spread_weight: Weight of the spread stage (dot-level model only):
+            after the maximum-likelihood fit, the parameters of
+            :data:`SPREAD_PARAMETERS` that were fitted are refined on ``NLL +
+            spread_weight * spread_loss`` over the table's cells
+            (:data:`SPREAD_GROUP_COLUMNS`; skipped for a table without them).
+            None: :data:`SPREAD_WEIGHT` for the dot-level model; 0: maximum
+            likelihood only.
 
     Returns:
         The :class:`CalibrationResult` (``params`` is the new parameter set).
+
+    Raises:
+        ValueError: For a negative ``spread_weight``.
     """
+    if spread_weight is not None and float(spread_weight) < 0.0:
+        raise ValueError(f"spread_weight must be >= 0, got {spread_weight}")
     reasons: dict[str, str] = {}
     if names is None:
         names, reasons = identifiable_parameters(table)
@@ -859,12 +1055,115 @@ def calibrate(table, out_json: str | os.PathLike | None = None, start: N.NoiseMo
         names = [nm for nm in names if nm not in SHAPE_PARAMETERS]
         for nm in SHAPE_PARAMETERS:
             reasons[nm] = "kept: acts only through fab_shape (fit without it)"
-    res = fit(batch_from_table(table) if batch is None else batch, start, names, steps=steps, learning_rate=learning_rate,
-              use_shape=use_shape)
+    batch = batch_from_table(table) if batch is None else batch
+    weight = (SPREAD_WEIGHT if dot_model else 0.0) if spread_weight is None else float(spread_weight)
+    # The groups are also kept without a spread stage: the result reports the spread loss.
+    groups = spread_groups(table, batch) if dot_model else None
+    res = fit(batch, start, names, steps=steps, learning_rate=learning_rate, use_shape=use_shape, spread=groups)
+    refine = [nm for nm in SPREAD_PARAMETERS if nm in res.names]
+    if groups is not None and refine and weight > 0.0:
+        res = refine_spread(res, batch, groups, weight, refine, steps=steps, learning_rate=learning_rate,
+                            use_shape=use_shape)
     res.reasons = reasons
+    if res.spread_weight > 0.0:
+        for nm in res.spread_names:
+            res.reasons[nm] = (res.reasons.get(nm, "fitted") + "; refined by the spread stage "
+                               f"(weight {res.spread_weight:g})")
     if out_json is not None:
         res.params.save_json(out_json)
     return res
+
+
+def refine_spread(res: CalibrationResult, batch: ImageBatch, groups: SpreadGroups, weight: float = SPREAD_WEIGHT,
+                  names: Sequence[str] = SPREAD_PARAMETERS, steps: int = 1500, learning_rate: float = 0.05,
+                  use_shape: bool = True) -> CalibrationResult:
+    """The spread stage: refine a maximum-likelihood result on NLL + weight * spread loss.
+
+    Args:
+        res: The maximum-likelihood result (its ``params`` are the start).
+        batch: Its images.
+        groups: Their cells (:func:`spread_groups`).
+        weight: Weight of the spread term.
+        names: Parameters to refine.
+        steps: Adam steps.
+        learning_rate: Peak learning rate.
+        use_shape: Include the fabrication shape terms.
+
+    Returns:
+        A result with the refined parameters; ``start``, ``names``,
+        ``nll_start`` and ``spread_start`` are those of ``res`` (the whole
+        calibration's), ``nll_ml`` and ``spread_ml`` its end values.
+    """
+    two = fit(batch, res.params, tuple(names), steps=steps, learning_rate=learning_rate, use_shape=use_shape,
+              spread=groups, spread_weight=weight)
+    return dataclasses.replace(
+        two, start=res.start, names=res.names, nll_start=res.nll_start, nll_ml=res.nll_end,
+        spread_start=res.spread_start, spread_ml=res.spread_end,
+        history=np.concatenate([res.history, two.history]), reasons=dict(res.reasons))
+
+
+def cross_validate_spread_weight(table, weights: Sequence[float], fold_column: str = "range_in",
+                                 steps: int = 1500, learning_rate: float = 0.05, tolerance: float = 0.2,
+                                 start: N.NoiseModelParams | None = None, progress: bool = False):
+    """Choose the spread stage's weight by leave-one-fold-out cross-validation.
+
+    For each value of ``fold_column`` (by default each range of the fit
+    part): the dot-level model is calibrated on the other values (the
+    maximum-likelihood stage once, the spread stage once per weight) and the
+    left-out part's spread loss is taken with the refined parameters.
+
+    Args:
+        table: The calibration table (the fit part of a validation grid).
+        weights: Spread weights to try (0 is maximum likelihood alone).
+        fold_column: Column whose values are the folds.
+        steps: Adam steps of each stage.
+        learning_rate: Peak learning rate.
+        tolerance: A group-axis counts as matched when ``|sd_model /
+            sd_pipeline - 1| <= tolerance`` (the validation's criterion).
+        start: Parameters to start from (defaults if None).
+        progress: Print a line per fold.
+
+    Returns:
+        DataFrame, one row per weight: ``weight``, ``cv_spread_loss`` (mean
+        squared log spread ratio over the left-out groups and axes),
+        ``matched`` and ``n`` (group-axes within ``tolerance``, of how many).
+
+    Raises:
+        ValueError: For fewer than two folds, a negative weight, or a table
+            without spread groups.
+    """
+    import pandas as pd
+
+    weights = [float(w) for w in weights]
+    if any(w < 0.0 for w in weights):
+        raise ValueError(f"spread weights must be >= 0, got {weights}")
+    folds = sorted(table[fold_column].unique())
+    if len(folds) < 2:
+        raise ValueError(f"need at least two values of {fold_column!r} to cross-validate, got {folds}")
+    sq = {w: [] for w in weights}
+    for fold in folds:
+        train, test = table[table[fold_column] != fold], table[table[fold_column] == fold]
+        b_train, b_test = batch_from_table(train), batch_from_table(test)
+        g_train, g_test = spread_groups(train, b_train), spread_groups(test, b_test)
+        if g_train is None or g_test is None:
+            raise ValueError(f"fold {fold_column} = {fold}: no spread groups (columns {SPREAD_GROUP_COLUMNS}, "
+                             f">= {SPREAD_MIN_IMAGES} poses)")
+        ml = calibrate(train, start=start, steps=steps, learning_rate=learning_rate, dot_model=True,
+                       batch=b_train, spread_weight=0.0)
+        refine = [nm for nm in SPREAD_PARAMETERS if nm in ml.names]
+        for w in weights:
+            p = (refine_spread(ml, b_train, g_train, w, refine, steps=steps, learning_rate=learning_rate).params
+                 if w > 0.0 and refine else ml.params)
+            r = np.asarray(_log_spread_ratios(p, image_moments(p, b_test), g_test))
+            sq[w].append(r[np.asarray(g_test.use)].reshape(-1))
+        if progress:
+            print(f"cross-validation: fold {fold_column} = {fold} done", flush=True)
+    rows = []
+    for w in weights:
+        r = np.concatenate(sq[w])
+        rows.append({"weight": w, "cv_spread_loss": float(np.mean(r**2)),
+                     "matched": int(np.sum(np.abs(np.exp(r) - 1.0) <= tolerance)), "n": int(r.size)})
+    return pd.DataFrame(rows)
 
 
 # ---------------------------------------------------------------------------
@@ -893,8 +1192,9 @@ def synthetic_table(params: N.NoiseModelParams, ranges_in: Sequence[float], inte
         tilt_sigma_deg: Target tilt sigma [deg].
 
     Returns:
-        DataFrame with :data:`REQUIRED_COLUMNS` plus ``status`` and the cell
-        factors ``range_in``, ``dot_sigma_in``.
+        DataFrame with :data:`REQUIRED_COLUMNS` plus ``status``, the cell
+        factors ``range_in``, ``dot_sigma_in``, and ``cell`` (its name) and
+        ``side`` (``"l"``), the spread stage's groups.
     """
     import pandas as pd
 
@@ -930,7 +1230,9 @@ def synthetic_table(params: N.NoiseModelParams, ranges_in: Sequence[float], inte
     pos = np.asarray(obs.position, np.float64)
     bled = np.asarray(obs.bled)
     lit = np.asarray(obs.lit)
-    cols = {"range_in": r_in, "dot_sigma_in": dsig, "intensity": inten, "lens": [lens] * n,
+    names = np.array([f"r{r:05.2f} i{i:.2f} dot{d:.3f}" for r, i, d in cells])
+    cols = {"cell": names[cell], "side": ["l"] * n,
+            "range_in": r_in, "dot_sigma_in": dsig, "intensity": inten, "lens": [lens] * n,
             "true_x_m": centre[:, 0], "true_y_m": centre[:, 1], "true_z_m": centre[:, 2],
             "detected": det, "shadow_scale": np.zeros(n),
             "status": np.where(det, "ok", np.where(bled, "bled", np.where(~lit, "no_target", "too_few_dots"))),
