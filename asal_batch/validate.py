@@ -665,8 +665,11 @@ def acceptance_table(cells, label: str = "calibrated"):
         DataFrame, one row per (cell, side) with, per axis, the spread ratio
         (model / pipeline), its 90 % interval from the pipeline's sample size,
         the bias difference, pass flags (None where fewer than
-        :data:`MIN_POSES` poses), and the detection difference and pass flag.
+        :data:`MIN_POSES` poses), and the detection difference, pass flag and
+        the pipeline rate's 95 % Wilson interval (``pipe_det_lo/hi``).
     """
+    from asal_batch.study.summary import wilson_interval
+
     import pandas as pd
 
     rows = []
@@ -677,6 +680,8 @@ def acceptance_table(cells, label: str = "calibrated"):
         row["model_p_det"] = c[f"{label}_p_det"]
         row["det_diff"] = c[f"{label}_p_det"] - c["pipe_det_rate"]
         row["det_pass"] = bool(abs(row["det_diff"]) <= DETECTION_TOLERANCE)
+        # 95 % Wilson interval of the pipeline's rate: how far sampling alone moves it.
+        row["pipe_det_lo"], row["pipe_det_hi"] = wilson_interval(c["n_detected"], c["n_images"])
         judged = c["n_detected"] >= MIN_POSES
         for ax in AXES:
             sd_p, sd_m = c[f"pipe_sd_{ax}_in"], c[f"{label}_sd_{ax}_in"]
@@ -859,6 +864,31 @@ def _acceptance_md(acc, title: str) -> str:
     return f"### {title}\n\n" + _markdown(acc, cols, heads, 3) + "\n"
 
 
+def _failed(flag) -> bool:
+    """A pass flag of an acceptance table that is False (not None/NaN: not judged)."""
+    return flag is not None and not (isinstance(flag, float) and math.isnan(flag)) and not bool(flag)
+
+
+def _misses_md(acc) -> str:
+    """The failed checks of an acceptance table, each with the pipeline's sampling interval."""
+    lines = []
+    for _, r in acc.iterrows():
+        name = f"{r['cell']} {r['side']}"
+        if _failed(r["det_pass"]):
+            inside = "inside" if r["pipe_det_lo"] <= r["model_p_det"] <= r["pipe_det_hi"] else "outside"
+            lines.append(f"- {name}: detection, model {r['model_p_det']:.3f} against {r['pipe_det_rate']:.3f} "
+                         f"({int(r['n_detected'])}/{int(r['n_images'])}; 95 % interval "
+                         f"{r['pipe_det_lo']:.3f}-{r['pipe_det_hi']:.3f}, the model {inside} it)")
+        for ax in AXES:
+            if _failed(r[f"spread_pass_{ax}"]):
+                lines.append(f"- {name}: spread {ax}, ratio {r[f'spread_ratio_{ax}']:.3f} (90 % interval from "
+                             f"the pipeline's {int(r['n_detected'])} poses: {r[f'spread_ratio_{ax}_lo']:.3f}-"
+                             f"{r[f'spread_ratio_{ax}_hi']:.3f})")
+            if _failed(r[f"bias_pass_{ax}"]):
+                lines.append(f"- {name}: bias {ax}, {r[f'bias_diff_{ax}_in']:+.4f} in")
+    return "\n".join(lines) if lines else "- none"
+
+
 def _summary_md(summ: dict) -> str:
     lines = ["| criterion | passed | judged |", "|---|---|---|"]
     for k, (p, n) in summ.items():
@@ -915,6 +945,7 @@ def _calibration_md(res, acc_cal, acc_def, acc_fit, images, res_ns, acc_ns) -> s
             "interval from the pipeline's sample size is in `acceptance.csv` (`spread_ratio_*_lo/hi`): with "
             "few images per cell a 20 % criterion is at the edge of what the sample resolves."), "",
             "Calibrated parameters:", "", _summary_md(acceptance_summary(acc_cal)), "",
+            "Failed checks of the calibrated parameters:", "", _misses_md(acc_cal), "",
             "Default parameters (for comparison):", "", _summary_md(acceptance_summary(acc_def)), "",
             ("The target-level model with its fabrication shape terms, calibrated the same way "
              "(`noise_params_target.json`, for comparison; mean NLL per image "

@@ -272,3 +272,29 @@ def test_saturated_noise_is_stronger_along_the_columns():
     iso = np.asarray(_observe_keys(params.replace(dot_saturated_column_ratio=1.0), keys, _target(p, u, v, n),
                                    zeros, jnp.zeros(2, jnp.float32)).position_sigma)[det].mean(axis=0)
     assert np.all(sd_model > iso)
+
+
+def test_oversized_dot_bleeds_an_unevenly_lit_target():
+    """The brightest dot past exposure_oversize bleeds the image even with the closest pair below exposure_bleed."""
+    params = N.NoiseModelParams(exposure_bleed=1.3, exposure_bleed_width=0.03, exposure_oversize=1.4)
+    pair, peak = jnp.log(1.2), jnp.log(1.6)
+    _, off = N.detection_probabilities(params.replace(exposure_oversize=1e6), jnp.log(1.0), 0.0, pair, peak)
+    _, on = N.detection_probabilities(params, jnp.log(1.0), 0.0, pair, peak)
+    _, even = N.detection_probabilities(params, jnp.log(1.0), 0.0, pair, pair)
+    assert float(off) < 0.1 and float(on) > 0.9 and float(even) < 0.1
+    # Both failures are independent: p = 1 - (1 - p_pair)(1 - p_over).
+    _, both = N.detection_probabilities(params, jnp.log(1.0), 0.0, jnp.log(1.3), jnp.log(1.4))
+    assert float(both) == pytest.approx(0.75, abs=1e-5)
+    # Larger dot images need more exposure to outgrow the size test, as the bloom's reach says.
+    f_small, f_ref, f_big = (float(N.oversize_threshold_factor(jnp.log(s))) for s in (0.5, 1.0, 2.0))
+    assert f_ref == pytest.approx(1.0) and f_small < 1.0 < f_big
+
+
+def test_oversize_constants_follow_the_camera_and_pipeline():
+    """BLOOM_PX_PER_FULLWELL and OVERSIZE_REACH_RADII are the CCD's bloom and the pipeline's size test."""
+    from asal_batch.sensing import ccd
+
+    c, p = ccd.CCDParams(), P.PipelineParams()
+    assert N.BLOOM_PX_PER_FULLWELL == c.bloom_px_per_fullwell
+    x = N.OVERSIZE_REACH_RADII
+    assert (1.0 + x) * (1.0 + c.bloom_column_stretch * x) == pytest.approx(p.dot_size_range[1] ** 2)

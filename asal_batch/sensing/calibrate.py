@@ -148,6 +148,7 @@ TRANSFORMS = {
     "exposure_min": "log",
     "exposure_min_width": "width",
     "exposure_bleed": "log",
+    "exposure_oversize": "log",
     "exposure_bleed_width": "width",
     "exposure_bleed_size_exponent": "real",
     "beam_exponent": "log",
@@ -178,6 +179,8 @@ FIT_START = {
     "dot_saturated_outlier_prob": 0.05,
     "shadow_gain": 0.005 * C.INCH,
 }
+#: Start of ``exposure_oversize`` relative to the start's ``exposure_bleed``.
+OVERSIZE_START_RATIO = 1.1
 #: Smallest logistic width a fit may reach (in log exposure or log residual).
 #: choice: 0.05. With few images in the transition the classes separate and
 #: the maximum-likelihood width collapses to 0 (a step: overconfident between
@@ -434,7 +437,8 @@ def _one_image(params: N.NoiseModelParams, p, u, v, n, intensity, intr, fab_bias
     in_view, cos_view = N.visibility(params, p, u, v, n, intr)
     expo = N.exposure_terms(params, p, u, v, intensity)
     log_e = expo.centre
-    p_lit, p_bleed = N.detection_probabilities(params, expo.lit, N.log_image_scale(p, intr.f_px), expo.bleed)
+    p_lit, p_bleed = N.detection_probabilities(params, expo.lit, N.log_image_scale(p, intr.f_px), expo.bleed,
+                                               expo.peak)
     # Biases. The camera sits at the origin of its own frame.
     fab_c = params.fab_gain * (fab_bias[0] * u + fab_bias[1] * v + fab_bias[2] * n)
     to_light = -p
@@ -776,6 +780,10 @@ def identifiable_parameters(df, min_events: int = 3, min_width_events: int = 10)
     n_bled = int(np.sum(status == "bled"))
     fit_bleed = n_bled >= min_events and n_det >= min_events
     decide("exposure_bleed", fit_bleed, f"{n_bled} bled images", f"{n_bled} bled images (< {min_events})")
+    # The brightest dot differs from the closest pair only with per-dot
+    # lighting: fitted by the dot-level calibration (DOT_PARAMETERS).
+    decide("exposure_oversize", fit_bleed and n_bled >= min_width_events, f"{n_bled} bled images",
+           f"{n_bled} bled images (< {min_width_events})")
     decide("exposure_bleed_width", n_bled >= min_width_events and n_det >= min_width_events,
            f"{n_bled} bled images", f"{n_bled} bled images (< {min_width_events})")
     p_true = jnp.asarray(df[["true_x_m", "true_y_m", "true_z_m"]].to_numpy(dtype=float), jnp.float32)
@@ -864,6 +872,11 @@ def start_params(start: N.NoiseModelParams, names: Sequence[str]) -> N.NoiseMode
         off = (TRANSFORMS[nm] in ("log", "logit", "width") and val <= 0.0) or (nm == "fab_fit_limit_px" and val >= 1e3)
         if off and nm in FIT_START:
             changes[nm] = FIT_START[nm]
+        if nm == "exposure_oversize" and val >= 1e3:
+            # A dot is too big once its bloom reaches past 1.21 of its radius
+            # (the 2.5x size test with the 1.5x column stretch); the closest
+            # pair merges at about 0.95 (its gap is 1.9 radii): ~10 % more exposure.
+            changes[nm] = OVERSIZE_START_RATIO * float(start.exposure_bleed)
     return start.replace(**changes)
 
 
@@ -959,7 +972,8 @@ def fit(batch: ImageBatch, start: N.NoiseModelParams | None = None, names: Seque
 #: Parameters of the dot-level model only (``dot_model`` = 1).
 DOT_PARAMETERS = ("dot_sigma_px", "dot_sigma_exposure_exponent", "dot_sigma_scale_exponent",
                   "dot_saturated_sigma_px", "dot_saturation_exposure", "dot_plane_offset_m",
-                  "dot_saturated_outlier_prob", "dot_saturated_column_ratio", "dot_outlier_exposure")
+                  "dot_saturated_outlier_prob", "dot_saturated_column_ratio", "dot_outlier_exposure",
+                  "exposure_oversize")
 #: Parameters the dot-level fit adds that a target-level fit keeps (the
 #: heavy tail of partly hidden dots, which the target-level model never fitted).
 DOT_TAIL_PARAMETERS = ("outlier_prob",)

@@ -100,6 +100,16 @@ _FAB_FIT_STREAM = 0x66616231
 #: of the 651 fit images whose brightest dot's exposure is 0.85-0.95 none is a
 #: 5-sigma centroid outlier; of those at 0.95-1.0, 17 % are.
 DOT_OUTLIER_WIDTH = 0.02
+#: Bloom reach per full well of excess charge [px]: ``CCDParams.bloom_px_per_fullwell``
+#: of :mod:`asal_batch.sensing.ccd`, the camera model the renders go through
+#: (tests/test_dot_model.py checks that the two agree).
+BLOOM_PX_PER_FULLWELL = 20.0
+#: Bloom reach, in dot radii, at which a dot fails the pipeline's size test:
+#: the blob's equivalent diameter passes ``PipelineParams.dot_size_range[1]``
+#: = 2.5 dot diameters when ``(1 + x) (1 + 1.5 x) = 2.5^2`` (the bloom reaches
+#: ``x`` radii across the CCD columns and ``CCDParams.bloom_column_stretch`` =
+#: 1.5 times that along them): x = 1.21.
+OVERSIZE_REACH_RADII = float((-2.5 + math.sqrt(2.5**2 - 4 * 1.5 * (1.0 - 2.5**2))) / (2 * 1.5))
 #: fold_in constants of the dot-level model's draws.
 _DOT_NOISE_STREAM = 0x646F7430
 _DOT_FIT_STREAM = 0x646F7431
@@ -303,6 +313,21 @@ class NoiseModelParams:
             :data:`DOT_OUTLIER_WIDTH`). choice: 0.0.
         dot_outlier_exposure: Exposure of the brightest dot above which those
             outliers start. choice: 1.0.
+        exposure_oversize: Exposure of the brightest dot above which its
+            bloom makes it too big for the pattern (the pipeline's dot-size
+            test, ``PipelineParams.dot_size_range``, rejects a blob more than
+            2.5 times the dot's expected diameter) and the image counts as
+            bled, even while the closest pair is still apart. The exposure
+            of the reference image scale (the 12 mm lens at the VAP); at
+            other scales it follows the bloom's reach
+            (:func:`oversize_threshold_factor`), with the width
+            ``exposure_bleed_width`` of the bleeding threshold. It matters
+            where a target is lit unevenly: the rendered left target of
+            install 5, off the lamps' axis, has its brightest dot 1.17 times
+            brighter than the dimmer of its closest pair, and fails by an
+            oversized dot at ranges where its pair has not merged.
+            choice: 1e6 (off).
+
         exposure_model: Which exposure the lighting terms use. 0: one
             exposure per target, ``intensity * (r_ref / r)^2 *
             cos(theta_off)^beam_exponent`` at its centre
@@ -356,6 +381,7 @@ class NoiseModelParams:
     dot_saturation_width: float = 0.1
     dot_saturated_column_ratio: float = 1.0
     dot_outlier_exposure: float = 1.0
+    exposure_oversize: float = 1.0e6
 
     # -- immutable update and (de)serialisation -------------------------------
     def replace(self, **changes: Any) -> "NoiseModelParams":
@@ -693,7 +719,7 @@ class Exposures(NamedTuple):
     peak: jnp.ndarray
 
 
-def detection_probabilities(params: NoiseModelParams, log_e, log_size=None, log_e_bleed=None):
+def detection_probabilities(params: NoiseModelParams, log_e, log_size=None, log_e_bleed=None, log_e_peak=None):
     """Probabilities of being lit enough and of bleeding, from log-exposure.
 
     Args:
@@ -704,19 +730,45 @@ def detection_probabilities(params: NoiseModelParams, log_e, log_size=None, log_
             depend on it (as before ``exposure_bleed_size_exponent``).
         log_e_bleed: log exposure the bleeding term uses (the closest pair of
             dots, :func:`exposure_terms`); None: ``log_e``.
+        log_e_peak: log exposure of the brightest dot, for the oversized-dot
+            term (``exposure_oversize``); None: ``log_e_bleed``.
 
     Returns:
         ``(p_lit, p_bleed)``, logistic in log-exposure about ``exposure_min``
         and ``exposure_bleed`` (times ``(s / s_ref)^k`` when ``log_size`` is
-        given) with their widths.
+        given) with their widths; ``p_bleed`` also counts the brightest dot
+        passing ``exposure_oversize`` (as independent failures).
     """
     p_lit = jax.nn.sigmoid((log_e - jnp.log(params.exposure_min)) / params.exposure_min_width)
-    log_bleed = jnp.log(params.exposure_bleed)
-    if log_size is not None:
-        log_bleed = log_bleed + params.exposure_bleed_size_exponent * log_size
+    size = 0.0 if log_size is None else params.exposure_bleed_size_exponent * log_size
+    size_over = 0.0 if log_size is None else jnp.log(oversize_threshold_factor(log_size))
     log_e_bleed = log_e if log_e_bleed is None else log_e_bleed
-    p_bleed = jax.nn.sigmoid((log_e_bleed - log_bleed) / params.exposure_bleed_width)
+    log_e_peak = log_e_bleed if log_e_peak is None else log_e_peak
+    p_pair = jax.nn.sigmoid((log_e_bleed - jnp.log(params.exposure_bleed) - size) / params.exposure_bleed_width)
+    p_over = jax.nn.sigmoid((log_e_peak - jnp.log(params.exposure_oversize) - size_over)
+                            / params.exposure_bleed_width)
+    p_bleed = 1.0 - (1.0 - p_pair) * (1.0 - p_over)
     return p_lit, p_bleed
+
+
+def oversize_threshold_factor(log_size):
+    """How the oversized-dot threshold scales with the image scale (``exposure_oversize`` at 1).
+
+    A saturated pixel's bloom reaches ``BLOOM_PX_PER_FULLWELL`` pixels per
+    full well of excess charge, so a dot of image radius ``r`` grows past the
+    size test once ``(E / E_sat - 1) * BLOOM_PX_PER_FULLWELL`` exceeds
+    :data:`OVERSIZE_REACH_RADII` ``* r``: its threshold goes as ``1 +
+    OVERSIZE_REACH_RADII * r / BLOOM_PX_PER_FULLWELL``, normalised to 1 at
+    the reference scale (``r`` = ``DOT_RADIUS * SIZE_REF``).
+
+    Args:
+        log_size: ``log(s / s_ref)`` (:func:`log_image_scale`), any shape.
+
+    Returns:
+        The factor, shape of ``log_size``.
+    """
+    lam = OVERSIZE_REACH_RADII * DOT_RADIUS * SIZE_REF / BLOOM_PX_PER_FULLWELL
+    return (1.0 + lam * jnp.exp(log_size)) / (1.0 + lam)
 
 
 def log_image_scale(p_cam, f_px):
@@ -1288,7 +1340,8 @@ def observe(
     expo = exposure_terms(params, centre_c, u_c, v_c, intensity)
     log_e = expo.centre
     # The size term is 0 * finite with the default exponent: p_bleed unchanged.
-    p_lit, p_bleed = detection_probabilities(params, expo.lit, log_image_scale(centre_c, intr.f_px), expo.bleed)
+    p_lit, p_bleed = detection_probabilities(params, expo.lit, log_image_scale(centre_c, intr.f_px), expo.bleed,
+                                             expo.peak)
     lit = jax.random.uniform(k_lit, dtype=dtype) < p_lit
     bled = jax.random.uniform(k_bleed, dtype=dtype) < p_bleed
     detected = in_view & lit & ~bled
