@@ -65,6 +65,9 @@ BIAS_TOLERANCE_IN = 0.02  # |model bias - pipeline bias| [in]
 DETECTION_TOLERANCE = 0.05  # |model P - pipeline rate|
 #: Fewest pipeline poses in a cell for its spread and bias to be judged.
 MIN_POSES = 5
+#: Replicates of the report's sampling check (:func:`exact_model_misses`).
+#: choice: 200 (about 20 s on the full grid; the mean misses to about +/-0.07).
+EXACT_MODEL_REPS = 200
 #: Camera pose perturbation per image. choice: the tool frame is moved by
 #: N(0, 0.2 in) per axis and turned by N(0, 0.5 deg) about each axis -- the
 #: size of the robot's and the approach's small errors -- so a cell's images
@@ -668,9 +671,9 @@ def acceptance_table(cells, label: str = "calibrated"):
         :data:`MIN_POSES` poses), and the detection difference, pass flag and
         the pipeline rate's 95 % Wilson interval (``pipe_det_lo/hi``).
     """
-    from asal_batch.study.summary import wilson_interval
-
     import pandas as pd
+
+    from asal_batch.study.summary import wilson_interval
 
     rows = []
     for _, c in cells.iterrows():
@@ -708,6 +711,74 @@ def acceptance_summary(acc) -> dict[str, tuple[int, int]]:
         for kind in ("spread", "bias"):
             col = acc[f"{kind}_pass_{ax}"].dropna()
             out[f"{kind} {ax}"] = (int(sum(bool(v) for v in col)), len(col))
+    return out
+
+
+def exact_model_misses(images, params, reps: int = 200, seed: int = 0) -> dict[str, float]:
+    """How many held-out checks a pipeline that *is* the model would fail, from sampling alone.
+
+    A parametric bootstrap: ``reps`` times, each held-out image's detection is
+    drawn from the model's probability and each detected image's error from
+    the model's distribution (both IPPE branches, the outlier mixture), on the
+    poses the pipeline actually detected; the draws are judged against the
+    model's own predictions by the acceptance criteria (:func:`acceptance_table`).
+
+    Args:
+        images: The per-image table (the held-out rows are used).
+        params: The model's parameters.
+        reps: Bootstrap replicates.
+        seed: Seed of the draws.
+
+    Returns:
+        ``{criterion: mean number of failed checks}`` (the criteria of
+        :func:`acceptance_summary`), plus ``"P(no miss)"``, the fraction of
+        replicates in which no check of any criterion failed, and ``"reps"``.
+    """
+    from asal_batch.sensing import calibrate as K
+
+    held = images[images["split"] == "held_out"].reset_index(drop=True)
+    mo = K.image_moments(params, K.batch_from_table(held))
+    p_det = np.asarray(mo.p_detect, float)
+    mean, alt = np.asarray(mo.mean, float), np.asarray(mo.mean_alt, float)
+    sigma, p_alt = np.asarray(mo.sigma, float), np.asarray(mo.p_alt, float)
+    p_out, scale = np.asarray(mo.p_outlier, float), float(params.outlier_scale)
+    pred_sd = np.asarray(mo.predictive_sigma(params.outlier_scale), float)
+    mix_mean = np.asarray(mo.mixture_mean(), float)
+    det = held["detected"].to_numpy(bool)
+    groups = list(held.groupby(["cell", "side"], sort=False).indices.values())
+    rng = np.random.default_rng(seed)
+    fails = {k: 0.0 for k in ("detection", *(f"{c} {ax}" for ax in AXES for c in ("spread", "bias")))}
+    clean = 0
+    for _ in range(int(reps)):
+        d_sim = rng.random(len(held)) < p_det
+        branch = rng.random(len(held)) < p_alt
+        out = rng.random(len(held)) < p_out
+        err = (np.where(branch[:, None], alt, mean)
+               + sigma * np.where(out, scale, 1.0)[:, None] * rng.standard_normal(mean.shape))
+        miss = 0
+        for idx in groups:
+            if abs(d_sim[idx].mean() - p_det[idx].mean()) > DETECTION_TOLERANCE:
+                fails["detection"] += 1
+                miss += 1
+            dk = idx[det[idx]]
+            if len(dk) < MIN_POSES:
+                continue
+            m = mix_mean[dk]
+            model_sd = np.sqrt(np.mean(pred_sd[dk] ** 2, axis=0) + m.var(axis=0))
+            sample = err[dk]
+            ratio = model_sd / sample.std(axis=0, ddof=1)
+            bias = m.mean(axis=0) - sample.mean(axis=0)
+            for j, ax in enumerate(AXES):
+                if abs(ratio[j] - 1.0) > SPREAD_TOLERANCE:
+                    fails[f"spread {ax}"] += 1
+                    miss += 1
+                if abs(bias[j]) > BIAS_TOLERANCE_IN * C.INCH:
+                    fails[f"bias {ax}"] += 1
+                    miss += 1
+        clean += miss == 0
+    out = {k: v / reps for k, v in fails.items()}
+    out["P(no miss)"] = clean / reps
+    out["reps"] = float(reps)
     return out
 
 
@@ -913,7 +984,17 @@ def _spread_stage_md(res) -> str:
             "likelihood alone does not reproduce the cells' spreads.")
 
 
-def _calibration_md(res, acc_cal, acc_def, acc_fit, images, res_ns, acc_ns) -> str:
+def _exact_md(exact: dict | None) -> str:
+    """The parametric bootstrap of :func:`exact_model_misses`, in a paragraph."""
+    if not exact:
+        return "Sampling check: not run."
+    per = ", ".join(f"{k} {v:.2f}" for k, v in exact.items() if k not in ("P(no miss)", "reps"))
+    return (f"Sampling check (`validate.exact_model_misses`, {exact.get('reps', 0):.0f} replicates): were the "
+            f"pipeline exactly the calibrated model, these held-out cells would still fail on average: {per} "
+            f"checks, and pass every check in {exact['P(no miss)']:.1%} of replicates.")
+
+
+def _calibration_md(res, acc_cal, acc_def, acc_fit, images, res_ns, acc_ns, exact=None) -> str:
     from asal_batch.sensing.noise import NoiseModelParams
 
     default = NoiseModelParams()
@@ -946,6 +1027,7 @@ def _calibration_md(res, acc_cal, acc_def, acc_fit, images, res_ns, acc_ns) -> s
             "few images per cell a 20 % criterion is at the edge of what the sample resolves."), "",
             "Calibrated parameters:", "", _summary_md(acceptance_summary(acc_cal)), "",
             "Failed checks of the calibrated parameters:", "", _misses_md(acc_cal), "",
+            _exact_md(exact), "",
             "Default parameters (for comparison):", "", _summary_md(acceptance_summary(acc_def)), "",
             ("The target-level model with its fabrication shape terms, calibrated the same way "
              "(`noise_params_target.json`, for comparison; mean NLL per image "
@@ -1069,7 +1151,8 @@ def run_validation(out_dir, quick: bool = False, seed: int = 0, progress: bool =
         ``acceptance_default`` (the same for the default parameters),
         ``params_target`` / ``acceptance_target`` (the fit of the target-level
         model with its shape terms, for comparison; formerly without the
-        fabrication shape terms).
+        fabrication shape terms), ``exact_model_misses``
+        (:func:`exact_model_misses` of the calibrated parameters).
     """
 
     out = Path(out_dir)
@@ -1152,14 +1235,15 @@ def _analyse(images, out: Path, wall: float, load_start: str, header: str, steps
     acc_def = acceptance_table(held, "default")
     acc_ns = acceptance_table(held, "target")
     acc_fit = acceptance_table(cells[cells["split"] == "fit"], "calibrated")
+    exact = exact_model_misses(images, res.params, reps=EXACT_MODEL_REPS, seed=seed)
 
     files = []
     images.to_csv(out / "images.csv", index=False)
     cells.to_csv(out / "cells.csv", index=False)
     acc_cal.assign(model="calibrated").to_csv(out / "acceptance.csv", index=False)
     (out / "cells.md").write_text(_cells_md(cells), encoding="utf-8")
-    (out / "calibration.md").write_text(_calibration_md(res, acc_cal, acc_def, acc_fit, images, res_ns, acc_ns),
-                                        encoding="utf-8")
+    (out / "calibration.md").write_text(_calibration_md(res, acc_cal, acc_def, acc_fit, images, res_ns, acc_ns,
+                                                        exact), encoding="utf-8")
     files += ["images.csv", "cells.csv", "acceptance.csv", "cells.md", "calibration.md", "performance.md",
               "noise_params.json",
               "noise_params_target.json"]
@@ -1205,6 +1289,7 @@ def _analyse(images, out: Path, wall: float, load_start: str, header: str, steps
                                         encoding="utf-8")
     return {"out_dir": str(out), "files": files, "n_images": len(images), "images_per_s": len(images) / wall,
             "params": res.params, "calibration": res, "acceptance": summ, "acceptance_default": summ_def,
+            "exact_model_misses": exact,
             "params_target": res_ns.params, "acceptance_target": acceptance_summary(acc_ns)}
 
 
@@ -1240,7 +1325,8 @@ def run_validate(args) -> int:
           f"{time.perf_counter() - t0:.0f} s; report in {res['out_dir']}")
     for k, (p, n) in res["acceptance"].items():
         ns, de = res["acceptance_target"][k], res["acceptance_default"][k]
+        ex = res["exact_model_misses"].get(k, float("nan"))
         print(f"  held-out {k:9s}: {p}/{n} cells pass (target-level model {ns[0]}/{ns[1]}, "
-              f"default params {de[0]}/{de[1]})")
+              f"default params {de[0]}/{de[1]}; an exact model would miss {ex:.2f} from sampling)")
     print("  calibrated parameters: " + json.dumps({k: round(v, 6) for k, v in res["params"].to_dict().items()}))
     return 0

@@ -303,3 +303,28 @@ def test_cross_validation_prefers_the_spread_stage(heavy_tail):
     assert loss[30.0] < 0.7 * loss[0.0], loss
     with pytest.raises(ValueError, match="two values"):
         K.cross_validate_spread_weight(heavy_tail[heavy_tail["range_in"] == 12.0], [0.0])
+
+
+def test_exact_model_misses_shrink_with_the_sample():
+    """The sampling check: an exact model fails the 20 % spread test often in 10-pose cells, rarely in 200-pose ones.
+
+    Perfect targets (the spread is the centroid noise alone), 4 cells, seeds 3
+    and 4, 100 replicates each. With 10 poses a sample std is good to about
+    24 %, so about 40 % of the cell-axes miss (seen: 1.7 of 4 in x); with 200 to
+    about 5 %, so almost none do (seen: 0.04; no miss at all in 95 %).
+    """
+    from asal_batch import validate as V
+
+    # No outliers, no apparent-plane bias: each pose's spread is its centroid noise.
+    params = TRUE_DOT.replace(outlier_prob=0.0, dot_plane_offset_m=0.0)
+
+    def misses(n, seed):
+        # Tilted 20 deg (sigma): the two IPPE branches far apart, no branch flips.
+        table = K.synthetic_table(params, [12.0, 9.0], [0.3, 0.6], [0.0], n, seed=seed, tilt_sigma_deg=20.0)
+        table["split"] = "held_out"
+        return V.exact_model_misses(table, params, reps=100, seed=seed)
+
+    small, large = misses(10, 3), misses(200, 4)
+    n_checks = 4  # cells x 1 side
+    assert small["spread x"] > 0.3 * n_checks, small
+    assert large["spread x"] < 0.1 * n_checks and large["P(no miss)"] > 0.5, large
