@@ -206,7 +206,8 @@ def test_tiny_rendered_grid_calibrates_and_reports(tmp_path, plan):
 #: A dot-level model to recover: centroid noise, an apparent dot plane
 #: 0.3 mm back, 5 % outliers (small enough that the pipeline limit rejects
 #: none of them), housing-light exposure.
-TRUE_DOT = N.NoiseModelParams(dot_model=1.0, exposure_model=1.0, dot_sigma_px=0.06, dot_plane_offset_m=3e-4,
+TRUE_DOT = N.NoiseModelParams(dot_model=1.0, exposure_model=1.0, bleed_reach_law=1.0, dot_sigma_px=0.06,
+                              dot_plane_offset_m=3e-4,
                               outlier_prob=0.05, fab_fit_limit_px=1.5, fab_fit_width=0.05, exposure_bleed=1.8,
                               exposure_bleed_width=0.05, exposure_min=0.2)
 DOT_TOLERANCES = {
@@ -241,8 +242,9 @@ SPREAD_TEST_NAMES = ["dot_sigma_px", "outlier_prob", "dot_plane_offset_m"]
 @pytest.fixture(scope="module")
 def heavy_tail():
     """480 images drawn from TRUE_DOT (seed 5); 4 % of the detected poses get an extra 15x-noise error."""
-    table = K.synthetic_table(TRUE_DOT.replace(outlier_prob=0.0), [12.0, 7.0], [0.3, 1.0], [0.0, 0.01], 60,
-                              seed=5)
+    # Bleeding as the power law with no size term: no cell loses most of its poses.
+    table = K.synthetic_table(TRUE_DOT.replace(outlier_prob=0.0, bleed_reach_law=0.0), [12.0, 7.0], [0.3, 1.0],
+                              [0.0, 0.01], 60, seed=5)
     mo = K.image_moments(TRUE_DOT, K.batch_from_table(table))
     sigma = np.asarray(mo.sigma, float)
     rng = np.random.default_rng(5)

@@ -286,15 +286,31 @@ def test_oversized_dot_bleeds_an_unevenly_lit_target():
     _, both = N.detection_probabilities(params, jnp.log(1.0), 0.0, jnp.log(1.3), jnp.log(1.4))
     assert float(both) == pytest.approx(0.75, abs=1e-5)
     # Larger dot images need more exposure to outgrow the size test, as the bloom's reach says.
-    f_small, f_ref, f_big = (float(N.oversize_threshold_factor(jnp.log(s))) for s in (0.5, 1.0, 2.0))
-    assert f_ref == pytest.approx(1.0) and f_small < 1.0 < f_big
+    f_small, f_ref, f_big = (float(N.bloom_threshold_factor(jnp.log(s), N.OVERSIZE_REACH_RADII))
+                             for s in (0.5, 1.0, 2.0))
+    assert f_ref == pytest.approx(1.0) and f_small < 1.0 < f_big < 2.0
+    # The bloom-reach law for the pair: the power-law exponent no longer acts.
+    law = params.replace(bleed_reach_law=1.0, exposure_bleed_size_exponent=5.0, exposure_oversize=1e6)
+    _, p_law = N.detection_probabilities(law, jnp.log(1.0), jnp.log(2.0), jnp.log(1.3))
+    want = 1.3 * float(N.bloom_threshold_factor(jnp.log(2.0), N.PAIR_REACH_RADII))
+    _, p_at = N.detection_probabilities(law, jnp.log(1.0), jnp.log(2.0), jnp.log(want))
+    assert float(p_law) < 0.1 and float(p_at) == pytest.approx(0.5, abs=1e-4)
 
 
 def test_oversize_constants_follow_the_camera_and_pipeline():
-    """BLOOM_PX_PER_FULLWELL and OVERSIZE_REACH_RADII are the CCD's bloom and the pipeline's size test."""
+    """The bloom constants are the CCD model's, the size test the pipeline's, the pair gap the pattern's."""
     from asal_batch.sensing import ccd
 
     c, p = ccd.CCDParams(), P.PipelineParams()
     assert N.BLOOM_PX_PER_FULLWELL == c.bloom_px_per_fullwell
+    assert N.BLOOM_COLUMN_STRETCH == c.bloom_column_stretch
     x = N.OVERSIZE_REACH_RADII
     assert (1.0 + x) * (1.0 + c.bloom_column_stretch * x) == pytest.approx(p.dot_size_range[1] ** 2)
+    # The pair merges when blooms of PAIR_REACH_RADII (across the columns), stretched along
+    # them, meet along the key-to-corner direction: check on the bloom ellipse directly.
+    a = N.PAIR_REACH_RADII * N.DOT_RADIUS
+    d = N.DOT_UV[N.BLEED_PAIR[1]] - N.DOT_UV[N.BLEED_PAIR[0]]
+    t = d / np.linalg.norm(d)
+    reach_along = a / math.sqrt(t[0] ** 2 + (t[1] / c.bloom_column_stretch) ** 2)
+    assert 2.0 * reach_along == pytest.approx(N.BLEED_GAP)
+    assert 0.8 < N.PAIR_REACH_RADII < 0.95

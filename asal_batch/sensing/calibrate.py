@@ -1048,8 +1048,11 @@ def calibrate(table, out_json: str | os.PathLike | None = None, start: N.NoiseMo
     if dot_model:
         # The dot-level model lights each dot with the housing lamps (the
         # bleeding of the closest pair, the dimmest dot's lighting).
-        start = start.replace(dot_model=1.0, exposure_model=1.0)
+        start = start.replace(dot_model=1.0, exposure_model=1.0, bleed_reach_law=1.0)
         reasons["exposure_model"] = "set: each dot lit by the housing lamps and the room light"
+        reasons["bleed_reach_law"] = "set: the bleeding threshold follows the bloom's reach"
+        reasons["exposure_bleed_size_exponent"] = "kept: not used by the bloom-reach law"
+        names = [nm for nm in names if nm != "exposure_bleed_size_exponent"]
         reasons["beam_exponent"] = "kept: not used by the housing-light exposure"
         names = [nm for nm in names if nm != "beam_exponent"]
         if float(start.fab_fit_limit_px) >= 1e3:

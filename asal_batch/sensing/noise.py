@@ -86,6 +86,8 @@ SIZE_REF = C.focal_px(C.DEFAULT_LENS) / LIGHT_REF_RANGE
 BLEED_PAIR = tuple(int(i) for i in min(
     ((i, j) for i in range(len(DOT_UV)) for j in range(i + 1, len(DOT_UV))),
     key=lambda ij: float(np.linalg.norm(DOT_UV[ij[0]] - DOT_UV[ij[1]]))))
+#: Edge-to-edge gap of the closest pair of dots [m].
+BLEED_GAP = float(np.linalg.norm(DOT_UV[BLEED_PAIR[0]] - DOT_UV[BLEED_PAIR[1]])) - 2.0 * DOT_RADIUS
 #: Housing lights in the camera frame (OpenCV axes): a ring of radius
 #: ``LIGHT_RING_RADIUS_IN`` in the lens plane, every lamp pointing along the
 #: optical axis (asal_batch.scene puts them there).
@@ -104,12 +106,22 @@ DOT_OUTLIER_WIDTH = 0.02
 #: of :mod:`asal_batch.sensing.ccd`, the camera model the renders go through
 #: (tests/test_dot_model.py checks that the two agree).
 BLOOM_PX_PER_FULLWELL = 20.0
-#: Bloom reach, in dot radii, at which a dot fails the pipeline's size test:
-#: the blob's equivalent diameter passes ``PipelineParams.dot_size_range[1]``
-#: = 2.5 dot diameters when ``(1 + x) (1 + 1.5 x) = 2.5^2`` (the bloom reaches
-#: ``x`` radii across the CCD columns and ``CCDParams.bloom_column_stretch`` =
-#: 1.5 times that along them): x = 1.21.
-OVERSIZE_REACH_RADII = float((-2.5 + math.sqrt(2.5**2 - 4 * 1.5 * (1.0 - 2.5**2))) / (2 * 1.5))
+#: Bloom reach along the CCD columns over that across them: ``CCDParams.bloom_column_stretch``.
+BLOOM_COLUMN_STRETCH = 1.5
+#: Bloom reach (across the columns), in dot radii, at which a dot fails the
+#: pipeline's size test: the blob's equivalent diameter passes
+#: ``PipelineParams.dot_size_range[1]`` = 2.5 dot diameters when ``(1 + x)
+#: (1 + 1.5 x) = 2.5^2``: x = 1.21.
+OVERSIZE_REACH_RADII = float((-2.5 + math.sqrt(2.5**2 - 4 * BLOOM_COLUMN_STRETCH * (1.0 - 2.5**2)))
+                             / (2 * BLOOM_COLUMN_STRETCH))
+#: Bloom reach (across the columns), in dot radii, at which the closest pair
+#: merges: both blooms must cover half the gap (``BLEED_GAP / 2`` = 0.95
+#: radii) along the pair's direction, where the elliptical bloom reaches
+#: 1.11 times farther than across the columns (the pair lies 35 deg off the
+#: target's u axis, which the cameras see along the image rows): 0.86.
+_PAIR_DIR = (DOT_UV[BLEED_PAIR[1]] - DOT_UV[BLEED_PAIR[0]]) / np.linalg.norm(DOT_UV[BLEED_PAIR[1]] - DOT_UV[BLEED_PAIR[0]])
+PAIR_REACH_RADII = float(BLEED_GAP / (2.0 * DOT_RADIUS)
+                         * math.sqrt(_PAIR_DIR[0] ** 2 + (_PAIR_DIR[1] / BLOOM_COLUMN_STRETCH) ** 2))
 #: fold_in constants of the dot-level model's draws.
 _DOT_NOISE_STREAM = 0x646F7430
 _DOT_FIT_STREAM = 0x646F7431
@@ -320,7 +332,8 @@ class NoiseModelParams:
             bled, even while the closest pair is still apart. The exposure
             of the reference image scale (the 12 mm lens at the VAP); at
             other scales it follows the bloom's reach
-            (:func:`oversize_threshold_factor`), with the width
+            (:func:`bloom_threshold_factor` with
+            :data:`OVERSIZE_REACH_RADII`), with the width
             ``exposure_bleed_width`` of the bleeding threshold. It matters
             where a target is lit unevenly: the rendered left target of
             install 5, off the lamps' axis, has its brightest dot 1.17 times
@@ -328,6 +341,15 @@ class NoiseModelParams:
             oversized dot at ranges where its pair has not merged.
             choice: 1e6 (off).
 
+        bleed_reach_law: How the bleeding threshold ``exposure_bleed``
+            scales with the image. 0: as ``(s / s_ref)^exposure_bleed_size_exponent``.
+            1: as the bloom's reach (:func:`bloom_threshold_factor` with
+            :data:`PAIR_REACH_RADII`), the law the oversized-dot threshold
+            always follows, with nothing fitted. A float flag, like
+            ``dot_model``. choice: 0.0 (runs as before); the calibrated file
+            sets 1 (in leave-one-range-out cross-validation on the renders
+            it predicted the left-out detections better than the fitted
+            power law).
         exposure_model: Which exposure the lighting terms use. 0: one
             exposure per target, ``intensity * (r_ref / r)^2 *
             cos(theta_off)^beam_exponent`` at its centre
@@ -382,6 +404,7 @@ class NoiseModelParams:
     dot_saturated_column_ratio: float = 1.0
     dot_outlier_exposure: float = 1.0
     exposure_oversize: float = 1.0e6
+    bleed_reach_law: float = 0.0
 
     # -- immutable update and (de)serialisation -------------------------------
     def replace(self, **changes: Any) -> "NoiseModelParams":
@@ -740,8 +763,13 @@ def detection_probabilities(params: NoiseModelParams, log_e, log_size=None, log_
         passing ``exposure_oversize`` (as independent failures).
     """
     p_lit = jax.nn.sigmoid((log_e - jnp.log(params.exposure_min)) / params.exposure_min_width)
-    size = 0.0 if log_size is None else params.exposure_bleed_size_exponent * log_size
-    size_over = 0.0 if log_size is None else jnp.log(oversize_threshold_factor(log_size))
+    if log_size is None:
+        size = size_over = 0.0
+    else:
+        power = params.exposure_bleed_size_exponent * log_size
+        reach = jnp.log(bloom_threshold_factor(log_size, PAIR_REACH_RADII))
+        size = jnp.where(params.bleed_reach_law > 0.5, reach, power)
+        size_over = jnp.log(bloom_threshold_factor(log_size, OVERSIZE_REACH_RADII))
     log_e_bleed = log_e if log_e_bleed is None else log_e_bleed
     log_e_peak = log_e_bleed if log_e_peak is None else log_e_peak
     p_pair = jax.nn.sigmoid((log_e_bleed - jnp.log(params.exposure_bleed) - size) / params.exposure_bleed_width)
@@ -751,23 +779,27 @@ def detection_probabilities(params: NoiseModelParams, log_e, log_size=None, log_
     return p_lit, p_bleed
 
 
-def oversize_threshold_factor(log_size):
-    """How the oversized-dot threshold scales with the image scale (``exposure_oversize`` at 1).
+def bloom_threshold_factor(log_size, reach_radii: float):
+    """How a bloom threshold scales with the image scale (1 at the reference scale).
 
     A saturated pixel's bloom reaches ``BLOOM_PX_PER_FULLWELL`` pixels per
-    full well of excess charge, so a dot of image radius ``r`` grows past the
-    size test once ``(E / E_sat - 1) * BLOOM_PX_PER_FULLWELL`` exceeds
-    :data:`OVERSIZE_REACH_RADII` ``* r``: its threshold goes as ``1 +
-    OVERSIZE_REACH_RADII * r / BLOOM_PX_PER_FULLWELL``, normalised to 1 at
-    the reference scale (``r`` = ``DOT_RADIUS * SIZE_REF``).
+    full well of excess charge, so a failure that needs the bloom to reach
+    ``reach_radii`` dot image radii ``r`` sets in once ``(E / E_sat - 1) *
+    BLOOM_PX_PER_FULLWELL`` exceeds ``reach_radii * r``: its threshold
+    exposure goes as ``1 + reach_radii * r / BLOOM_PX_PER_FULLWELL``, here
+    normalised to 1 at the reference scale (``r`` = ``DOT_RADIUS *
+    SIZE_REF``, the 12 mm lens at the VAP). Dots imaged larger need more
+    exposure, by less than in proportion.
 
     Args:
         log_size: ``log(s / s_ref)`` (:func:`log_image_scale`), any shape.
+        reach_radii: The reach the failure needs, in dot radii
+            (:data:`PAIR_REACH_RADII`, :data:`OVERSIZE_REACH_RADII`).
 
     Returns:
         The factor, shape of ``log_size``.
     """
-    lam = OVERSIZE_REACH_RADII * DOT_RADIUS * SIZE_REF / BLOOM_PX_PER_FULLWELL
+    lam = reach_radii * DOT_RADIUS * SIZE_REF / BLOOM_PX_PER_FULLWELL
     return (1.0 + lam * jnp.exp(log_size)) / (1.0 + lam)
 
 
