@@ -330,3 +330,27 @@ def test_exact_model_misses_shrink_with_the_sample():
     n_checks = 4  # cells x 1 side
     assert small["spread x"] > 0.3 * n_checks, small
     assert large["spread x"] < 0.1 * n_checks and large["P(no miss)"] > 0.5, large
+
+
+def test_shipped_calibration_is_reproduced_from_the_shipped_images(tmp_path):
+    """studies/noise_params_calibrated.json is what reanalyse fits on studies/validation_images.csv.gz.
+
+    Every fitted parameter within 1 % (relative, or 1e-4 absolute near 0;
+    seen: identical), and the held-out acceptance the README states, with one
+    check of slack per criterion (seen: detection 55/56, spread 45/44/44,
+    bias 45/45/45).
+    """
+    from pathlib import Path
+
+    from asal_batch import validate as V
+
+    root = Path(__file__).resolve().parents[1] / "studies"
+    res = V.reanalyse(root / "validation_images.csv.gz", tmp_path)
+    shipped = N.NoiseModelParams.load_json(root / "noise_params_calibrated.json")
+    for name in res["calibration"].names:
+        got, want = float(getattr(res["params"], name)), float(getattr(shipped, name))
+        assert abs(got - want) <= max(0.01 * abs(want), 1e-4), (name, got, want)
+    acc = res["acceptance"]
+    assert acc["detection"][0] >= 54 and acc["detection"][1] == 56, acc
+    for ax in "xyz":
+        assert acc[f"spread {ax}"][0] >= 43 and acc[f"bias {ax}"][0] >= 44, acc
