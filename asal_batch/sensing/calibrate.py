@@ -60,7 +60,10 @@ and the outlier probability of an image grows once its brightest dot passes
 ``dot_outlier_exposure`` (``dot_saturated_outlier_prob``). With ``exposure_model = 1`` the
 exposures are each dot's lighting by the housing lamps
 (:func:`~asal_batch.sensing.noise.exposure_terms`): ``p_lit`` of the dimmest
-dot, ``p_bleed`` of the closest pair.
+dot, ``p_bleed`` of the closest pair and, independently, of the brightest dot
+outgrowing the pipeline's size test (``exposure_oversize``); with
+``bleed_reach_law = 1`` both thresholds scale with the dot's image size as the
+bloom's reach (:func:`~asal_batch.sensing.noise.bloom_threshold_factor`).
 
 With ``y_i = 1`` when the pipeline reported a pose for the own target (a
 wrong target, a bled or under-lit pattern, a rejected fit all give 0)::

@@ -340,7 +340,6 @@ class NoiseModelParams:
             brighter than the dimmer of its closest pair, and fails by an
             oversized dot at ranges where its pair has not merged.
             choice: 1e6 (off).
-
         bleed_reach_law: How the bleeding threshold ``exposure_bleed``
             scales with the image. 0: as ``(s / s_ref)^exposure_bleed_size_exponent``.
             1: as the bloom's reach (:func:`bloom_threshold_factor` with
@@ -758,9 +757,11 @@ def detection_probabilities(params: NoiseModelParams, log_e, log_size=None, log_
 
     Returns:
         ``(p_lit, p_bleed)``, logistic in log-exposure about ``exposure_min``
-        and ``exposure_bleed`` (times ``(s / s_ref)^k`` when ``log_size`` is
-        given) with their widths; ``p_bleed`` also counts the brightest dot
-        passing ``exposure_oversize`` (as independent failures).
+        and ``exposure_bleed`` with their widths; when ``log_size`` is given
+        the bleeding threshold is scaled by ``(s / s_ref)^k``, or with
+        ``bleed_reach_law`` = 1 by :func:`bloom_threshold_factor`.
+        ``p_bleed`` also counts the brightest dot passing
+        ``exposure_oversize`` (an independent failure).
     """
     p_lit = jax.nn.sigmoid((log_e - jnp.log(params.exposure_min)) / params.exposure_min_width)
     if log_size is None:
