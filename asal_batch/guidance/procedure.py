@@ -240,12 +240,13 @@ def _image_side(cfg, nparams, intr, params, row, key, p_true, r_true, side, inte
     # The far-side target is given the own target's fabrication (its own is not drawn).
     dots = jnp.stack([params.dot_offsets[side], params.dot_offsets[side]])
     mask = jnp.stack([params.mask_shift[side], params.mask_shift[side]])
-    sel = noise_model.select_target(nparams, key, cpos, crot, cands, pattern_ok, intensity, intr, p_true,
-                                    fab_bias=fab, shadow_scale=params.shadow_scale, fab_shape=shape,
-                                    dot_offsets=dots, mask_shift=mask)
-    own = noise_model.observe(nparams, key, cpos, crot, jax.tree.map(lambda x: x[0], cands), intensity, intr,
-                              fab_bias=fab[0], shadow_scale=params.shadow_scale, fab_shape=shape[0],
-                              dot_offsets=dots[0], mask_shift=mask[0])
+    # One draw per candidate: the own target's statistics come from the very
+    # observation the identification chose from (same image, same noise).
+    obs = noise_model.observe_candidates(nparams, key, cpos, crot, cands, intensity, intr, fab_bias=fab,
+                                         shadow_scale=params.shadow_scale, fab_shape=shape, dot_offsets=dots,
+                                         mask_shift=mask)
+    sel = noise_model.choose_target(obs, cands, pattern_ok, p_true)
+    own = jax.tree.map(lambda x: x[0], obs)
     return sel, own
 
 

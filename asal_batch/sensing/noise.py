@@ -1523,6 +1523,33 @@ def select_target(
     Returns:
         The :class:`Selection`.
     """
+    obs = observe_candidates(params, key, cam_pos, cam_rot, candidates, intensity, intr, fab_bias, shadow_scale,
+                             fab_shape, dot_offsets, mask_shift)
+    return choose_target(obs, candidates, pattern_ok, ee_midpoint)
+
+
+def observe_candidates(params: NoiseModelParams, key, cam_pos, cam_rot, candidates: TargetView, intensity,
+                       intr: CameraIntrinsics, fab_bias=None, shadow_scale=1.0, fab_shape=None, dot_offsets=None,
+                       mask_shift=None) -> ImageObservation:
+    """:func:`observe` of every candidate target of one image (the first half of :func:`select_target`).
+
+    Args:
+        params: Model parameters.
+        key: PRNG key of this image (split once per candidate).
+        cam_pos: Camera optical centre in world (3,) [m].
+        cam_rot: Camera rotation (3, 3).
+        candidates: Candidate targets, each field (K, 3).
+        intensity: Relative light intensity of this image.
+        intr: Camera intrinsics.
+        fab_bias: Per-candidate fabrication bias (K, 3) [m], zeros if None.
+        shadow_scale: Multiplier of the shadow bias.
+        fab_shape: Per-candidate fabrication shape terms (K, 3); None leaves them out.
+        dot_offsets: Per-candidate dot placement errors (K, n_dots, 2) [m]; None: perfect.
+        mask_shift: Per-candidate mask shifts (K, 2) [m]; None: none.
+
+    Returns:
+        The :class:`ImageObservation` of each candidate (leading axis K).
+    """
     n_cand = candidates.centre.shape[0]
     dtype = jnp.result_type(jnp.asarray(cam_pos), jnp.float32)
     fab = jnp.zeros((n_cand, 3), dtype) if fab_bias is None else jnp.asarray(fab_bias, dtype)
@@ -1538,6 +1565,22 @@ def select_target(
         obs = jax.vmap(lambda k, c, f, d, m: one(k, c, f, None, d, m))(k_cands, candidates, fab, dots, mask)
     else:
         obs = jax.vmap(one)(k_cands, candidates, fab, jnp.asarray(fab_shape, dtype), dots, mask)
+    return obs
+
+
+def choose_target(obs: ImageObservation, candidates: TargetView, pattern_ok, ee_midpoint) -> Selection:
+    """The identification step of :func:`select_target` on already drawn observations.
+
+    Args:
+        obs: Each candidate's observation (:func:`observe_candidates`).
+        candidates: The candidate targets, each field (K, 3).
+        pattern_ok: (K,) bool, whether each candidate's pattern passes identification.
+        ee_midpoint: End-effector midpoint in world (3,) [m].
+
+    Returns:
+        The :class:`Selection`.
+    """
+    dtype = obs.position.dtype
     eligible = obs.detected & jnp.asarray(pattern_ok, bool)
     dist = jnp.linalg.norm(jnp.asarray(candidates.centre, dtype) - jnp.asarray(ee_midpoint, dtype), axis=-1)
     best = jnp.argmin(jnp.where(eligible, dist, jnp.inf))
