@@ -885,24 +885,24 @@ def _figures(images, cells, out: Path) -> list[str]:
 # ---------------------------------------------------------------------------
 # Reports
 # ---------------------------------------------------------------------------
-def _fmt(x, digits: int = 4) -> str:
-    if x is None or (isinstance(x, float) and not np.isfinite(x)):
-        return "-"
-    if isinstance(x, (bool, np.bool_)):
-        return "pass" if x else "FAIL"
-    if isinstance(x, (int, np.integer)):
-        return str(int(x))
-    if isinstance(x, (float, np.floating)):
-        return f"{x:.{digits}g}"
-    return str(x)
-
-
 def _markdown(df, columns: Sequence[str], headers: Sequence[str] | None = None, digits: int = 4) -> str:
+    """Columns of a table as Markdown (``study.report.markdown_table``): floats to ``digits``
+    significant digits, pass flags as pass/FAIL, unjudged cells as ``-``."""
+    from asal_batch.study.report import markdown_table
+
     headers = list(headers or columns)
-    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
-    for _, r in df.iterrows():
-        lines.append("| " + " | ".join(_fmt(r[c], digits) for c in columns) + " |")
-    return "\n".join(lines)
+    t = df[list(columns)].reset_index(drop=True)
+
+    def flag(v):
+        if v is None or (isinstance(v, float) and not np.isfinite(v)):
+            return "-"
+        return ("pass" if v else "FAIL") if isinstance(v, (bool, np.bool_)) else v
+
+    for c in t.columns:
+        if t[c].dtype == bool or (t[c].dtype == object and t[c].map(lambda v: isinstance(v, (bool, np.bool_))).any()):
+            t[c] = t[c].map(flag)
+    t.columns = headers
+    return markdown_table(t, digits={h: f".{digits}g" for h in headers})
 
 
 def _cells_md(cells) -> str:
