@@ -249,3 +249,71 @@ def bracketed_radiance(shoot, model, headroom: float = 16.0) -> np.ndarray:
     with dimmed_lights(model, headroom):
         dim = shoot()
     return merge_bracket(normal, dim, headroom)
+
+
+# ---------------------------------------------------------------------------
+# Target geometry and lights of a compiled install scene (validation and vision sensor)
+# ---------------------------------------------------------------------------
+def target_geoms(model, node_name: str, strut: int) -> tuple[list[int], int]:
+    """Geom ids of a receptacle target's dots (``TARGET_DOTS_IN`` order) and of its mask.
+
+    Args:
+        model: Compiled ``mujoco.MjModel`` of an install scene (:mod:`asal_batch.scene`).
+        node_name: The node's name (``truss.node_names[node]``).
+        strut: The strut whose receptacle carries the target.
+
+    Returns:
+        ``(dot_ids, mask_id)``; ids are -1 where the scene has no such geom.
+    """
+    import mujoco
+
+    prefix = f"node_{node_name}_rec{strut}"
+    dots = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"{prefix}_dot{j}")
+            for j in range(len(C.TARGET_DOTS_IN))]
+    return dots, mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"{prefix}_mask")
+
+
+def displace_target(model, data, dot_ids, mask_id: int, geom_pos0: np.ndarray, u: np.ndarray, v: np.ndarray,
+                    dot_offsets=None, mask_shift=None) -> None:
+    """Put a target's dots and mask where its fabrication put them (paper §3, §7).
+
+    Each dot moves by its own placement error plus the mask's shift, the
+    mask by the shift, in the target plane; ``mj_forward`` is left to the
+    caller.
+
+    Args:
+        model: Compiled model (``geom_pos`` is written).
+        data: Its data (the dots' body orientation is read).
+        dot_ids: The dots' geom ids (:func:`target_geoms`).
+        mask_id: The mask's geom id (-1: none moved).
+        geom_pos0: ``model.geom_pos`` as built, (n_geom, 3): every move starts from it.
+        u: The target's u axis in the world frame (3,).
+        v: Its v axis (3,).
+        dot_offsets: (n_dots, 2) placement errors in (u, v) [m]; zeros if None.
+        mask_shift: (2,) mask shift in (u, v) [m]; zeros if None.
+    """
+    ids = list(dot_ids)
+    n = len(ids)
+    off = np.zeros((n, 2)) if dot_offsets is None else np.asarray(dot_offsets, float).reshape(n, 2)
+    shift = np.zeros(2) if mask_shift is None else np.asarray(mask_shift, float).reshape(2)
+    u, v = np.asarray(u, float), np.asarray(v, float)
+    r_body = data.xmat[model.geom_bodyid[ids[0]]].reshape(3, 3)
+    uv = off + shift
+    # A world displacement w is R^T w in the body frame (row vectors: w @ R).
+    model.geom_pos[ids] = geom_pos0[ids] + (uv[:, :1] * u + uv[:, 1:] * v) @ r_body
+    if mask_id >= 0:
+        model.geom_pos[mask_id] = geom_pos0[mask_id] + (shift[0] * u + shift[1] * v) @ r_body
+
+
+def scale_lights(model, base, intensity: float, ids=None) -> None:
+    """Set lights to ``intensity`` times their built colours (the housing's relative intensity, paper §7).
+
+    Args:
+        model: Compiled model.
+        base: ``(diffuse, specular, ambient)`` copies of the model's light arrays as built.
+        intensity: Relative intensity (1.0 = as built).
+        ids: Light ids to set; None: all.
+    """
+    sel = slice(None) if ids is None else np.asarray(list(ids), int)
+    for arr, b in zip((model.light_diffuse, model.light_specular, model.light_ambient), base):
+        arr[sel] = b[sel] * intensity

@@ -51,7 +51,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 
 from asal_batch import constants as C
-from asal_batch.render import camera_pose
+from asal_batch.render import camera_pose, displace_target, scale_lights, target_geoms
 from asal_batch.scene import build_install_scene
 from asal_batch.sensing import pipeline as P
 
@@ -220,10 +220,7 @@ class InstallShooter:
         self._mask: dict[str, int] = {}
         self._geom_pos0 = m.geom_pos.copy()
         for side, node in self.sides.items():
-            prefix = f"node_{truss.node_names[node]}_rec{strut}"
-            self._dots[side] = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{prefix}_dot{j}")
-                                for j in range(len(C.TARGET_DOTS_IN))]
-            self._mask[side] = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{prefix}_mask")
+            self._dots[side], self._mask[side] = target_geoms(m, truss.node_names[node], strut)
         self.intensity = 1.0
         # Nominal (unfabricated) target frames; the nodes do not move with the wrist.
         self._frames = {side: _frame_from_dots(self.data.geom_xpos[ids].copy()) for side, ids in self._dots.items()}
@@ -249,10 +246,7 @@ class InstallShooter:
         """Relative housing light intensity (1.0 = the fixed level suiting 12 in, paper §7)."""
         if not (np.isfinite(intensity) and intensity >= 0):
             raise ValueError(f"intensity must be >= 0, got {intensity!r}")
-        d, s, a = self._light0
-        self.model.light_diffuse[:] = d * intensity
-        self.model.light_specular[:] = s * intensity
-        self.model.light_ambient[:] = a * intensity
+        scale_lights(self.model, self._light0, intensity)
         self.intensity = float(intensity)
 
     def target_frame(self, side: str) -> dict[str, np.ndarray]:
@@ -280,20 +274,10 @@ class InstallShooter:
         """
         import mujoco
 
-        m, d = self.model, self.data
-        ids = self._dots[side]
-        n = len(ids)
-        off = np.zeros((n, 2)) if dot_offsets is None else np.asarray(dot_offsets, float).reshape(n, 2)
-        shift = np.zeros(2) if mask_shift is None else np.asarray(mask_shift, float).reshape(2)
         fr = self._frames[side]
-        body = m.geom_bodyid[ids[0]]
-        r_body = d.xmat[body].reshape(3, 3)
-        uv = off + shift
-        world = uv[:, :1] * fr["u"] + uv[:, 1:] * fr["v"]
-        m.geom_pos[ids] = self._geom_pos0[ids] + world @ r_body  # world -> body: R^T w
-        mask_w = shift[0] * fr["u"] + shift[1] * fr["v"]
-        m.geom_pos[self._mask[side]] = self._geom_pos0[self._mask[side]] + r_body.T @ mask_w
-        mujoco.mj_forward(m, d)
+        displace_target(self.model, self.data, self._dots[side], self._mask[side], self._geom_pos0, fr["u"],
+                        fr["v"], dot_offsets, mask_shift)
+        mujoco.mj_forward(self.model, self.data)
 
     def camera(self, side: str) -> tuple[np.ndarray, np.ndarray]:
         """Camera optical centre and OpenCV axes (columns) in the install frame."""

@@ -56,7 +56,13 @@ import pandas as pd  # noqa: E402
 
 from asal_batch import constants as C  # noqa: E402
 from asal_batch.guidance import procedure as P  # noqa: E402
-from asal_batch.render import bracketed_radiance, housing_lights  # noqa: E402
+from asal_batch.render import (  # noqa: E402
+    bracketed_radiance,
+    displace_target,
+    housing_lights,
+    scale_lights,
+    target_geoms,
+)
 from asal_batch.sensing import noise as noise_model  # noqa: E402
 
 IN = C.INCH
@@ -110,9 +116,10 @@ class VisionScene:
         data: Its ``mujoco.MjData``.
         cam_ids: World camera ids, left and right.
         light_ids: Housing light ids per side.
-        light_base: Diffuse and specular of each light at intensity 1.
+        light_base: Diffuse, specular and ambient of the model's lights at intensity 1.
         own_dots: Dot geom ids of each end's own target (None where no receptacle).
-        own_dot_pos: Their model ``geom_pos`` as built (restored per episode).
+        own_masks: Mask geom id of each end's own target (-1 where no receptacle).
+        geom_pos0: The model's ``geom_pos`` as built (every episode's fabrication starts from it).
         scene_centre: Own target centre in the compiled scene (2, 3) [m].
     """
 
@@ -121,9 +128,10 @@ class VisionScene:
     data: object
     cam_ids: tuple[int, int]
     light_ids: list
-    light_base: tuple[np.ndarray, np.ndarray]
+    light_base: tuple[np.ndarray, np.ndarray, np.ndarray]
     own_dots: list
-    own_dot_pos: list
+    own_masks: list
+    geom_pos0: np.ndarray
     scene_centre: np.ndarray
     renderer: object = None
 
@@ -180,22 +188,21 @@ def _build_vision_scene(plan, number, lens, gravity_scale, shadows) -> VisionSce
     light_ids = [[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_LIGHT, f"light_{s}{k}")
                   for k in range(C.LIGHTS_PER_HOUSING)] for s in "lr"]
     truss, ins = plan.truss, scene.install
-    own, own_pos, centre = [], [], np.zeros((2, 3))
+    own, masks, centre = [], [], np.zeros((2, 3))
     for s, side in enumerate("lr"):
         node = scene.receptacle_sides.get(side)
         if node is None:
             own.append(None)
-            own_pos.append(None)
+            masks.append(-1)
             continue
-        gid = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM,
-                                 f"node_{truss.node_names[node]}_rec{ins.strut}_dot{j}")
-               for j in range(len(C.TARGET_DOTS_IN))]
+        gid, mask = target_geoms(model, truss.node_names[node], ins.strut)
         own.append(gid)
-        own_pos.append(model.geom_pos[gid].copy())
+        masks.append(mask)
         centre[s] = data.geom_xpos[gid[:4]].mean(axis=0)
     return VisionScene(scene=scene, model=model, data=data, cam_ids=cam_ids, light_ids=light_ids,
-                       light_base=(model.light_diffuse.copy(), model.light_specular.copy()),
-                       own_dots=own, own_dot_pos=own_pos, scene_centre=centre)
+                       light_base=(model.light_diffuse.copy(), model.light_specular.copy(),
+                                   model.light_ambient.copy()),
+                       own_dots=own, own_masks=masks, geom_pos0=model.geom_pos.copy(), scene_centre=centre)
 
 
 def _quat(rot: np.ndarray) -> np.ndarray:
@@ -207,17 +214,13 @@ def _quat(rot: np.ndarray) -> np.ndarray:
 
 
 def _set_fabrication(vs: VisionScene, row, dot_offsets: np.ndarray, mask_shift: np.ndarray) -> None:
-    """Put each dot of each own target where the episode's fabrication put it: its own
-    placement error plus the mask's shift, in the target plane."""
-    m, d = vs.model, vs.data
+    """Put each own target's dots and mask where the episode's fabrication put them
+    (:func:`asal_batch.render.displace_target`)."""
     for s in range(2):
         if vs.own_dots[s] is None:
             continue
-        u, v = np.asarray(row.target[s][1]), np.asarray(row.target[s][2])
-        for j, g in enumerate(vs.own_dots[s]):
-            off = dot_offsets[s, j] + mask_shift[s]
-            xmat = d.xmat[m.geom_bodyid[g]].reshape(3, 3)
-            m.geom_pos[g] = vs.own_dot_pos[s][j] + xmat.T @ (off[0] * u + off[1] * v)
+        displace_target(vs.model, vs.data, vs.own_dots[s], vs.own_masks[s], vs.geom_pos0, row.target[s][1],
+                        row.target[s][2], dot_offsets[s], mask_shift[s])
 
 
 def _render(vs: VisionScene, width: int, height: int, headroom: float = 16.0) -> list[np.ndarray]:
@@ -276,10 +279,7 @@ def _sense(vs: VisionScene, cfg, row, st, tp, cams, own_true, rng, width, height
     d.mocap_pos[0] = np.asarray(tp.p_true)
     d.mocap_quat[0] = _quat(np.asarray(tp.r_true))
     intensity = float(tp.intensity)
-    for s in range(2):
-        for lid in vs.light_ids[s]:
-            m.light_diffuse[lid] = vs.light_base[0][lid] * intensity
-            m.light_specular[lid] = vs.light_base[1][lid] * intensity
+    scale_lights(m, vs.light_base, intensity, [lid for ids in vs.light_ids for lid in ids])
     cam_pos, cam_rot = (np.asarray(x, float) for x in cams)
     own_true = np.asarray(own_true, float)
     for s in range(2):
