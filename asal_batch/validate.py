@@ -575,6 +575,32 @@ def add_predictions(images, params_by_label: dict):
     return out
 
 
+def model_cell_spread(sd: np.ndarray, mean: np.ndarray) -> np.ndarray:
+    """A model's error spread over a cell's poses: sqrt(mean predicted variance + variance of the predicted means).
+
+    Args:
+        sd: Predicted std per pose (n, ...) (``Moments.predictive_sigma``).
+        mean: Predicted mean error per pose (n, ...).
+
+    Returns:
+        The spread, shape ``sd.shape[1:]`` (the variance of one pose's mean is 0).
+    """
+    sd, mean = np.asarray(sd, float), np.asarray(mean, float)
+    return np.sqrt(np.mean(sd**2, axis=0) + (mean.var(axis=0) if len(mean) > 1 else 0.0))
+
+
+def _det_pass(diff: float) -> bool:
+    return bool(abs(diff) <= DETECTION_TOLERANCE)
+
+
+def _spread_pass(ratio: float) -> bool:
+    return bool(abs(ratio - 1.0) <= SPREAD_TOLERANCE)
+
+
+def _bias_pass(diff_in: float) -> bool:
+    return bool(abs(diff_in) <= BIAS_TOLERANCE_IN)
+
+
 def _spread_ci(sd: float, n: int, level: float = 0.9) -> tuple[float, float]:
     """Confidence interval of a normal std from a sample std of n values."""
     from scipy import stats
@@ -636,7 +662,7 @@ def summarise_cells(images, labels: Sequence[str]):
                 m = base[f"model_{lb}_mean_{ax}_in"].to_numpy(float)
                 s = base[f"model_{lb}_sd_{ax}_in"].to_numpy(float)
                 row[f"{lb}_bias_{ax}_in"] = float(m.mean())
-                row[f"{lb}_sd_{ax}_in"] = float(math.sqrt(np.mean(s**2) + (m.var() if len(m) > 1 else 0.0)))
+                row[f"{lb}_sd_{ax}_in"] = float(model_cell_spread(s, m))
         rows.append(row)
     return pd.DataFrame(rows)
 
@@ -666,7 +692,7 @@ def acceptance_table(cells, label: str = "calibrated"):
         row["pipe_det_rate"] = c["pipe_det_rate"]
         row["model_p_det"] = c[f"{label}_p_det"]
         row["det_diff"] = c[f"{label}_p_det"] - c["pipe_det_rate"]
-        row["det_pass"] = bool(abs(row["det_diff"]) <= DETECTION_TOLERANCE)
+        row["det_pass"] = _det_pass(row["det_diff"])
         # 95 % Wilson interval of the pipeline's rate: how far sampling alone moves it.
         row["pipe_det_lo"], row["pipe_det_hi"] = wilson_interval(c["n_detected"], c["n_images"])
         judged = c["n_detected"] >= MIN_POSES
@@ -680,10 +706,10 @@ def acceptance_table(cells, label: str = "calibrated"):
             # Interval of model / true pipeline spread, from the pipeline's sample.
             row[f"spread_ratio_{ax}_lo"] = sd_m / hi if judged else np.nan
             row[f"spread_ratio_{ax}_hi"] = sd_m / lo if judged else np.nan
-            row[f"spread_pass_{ax}"] = bool(abs(ratio - 1.0) <= SPREAD_TOLERANCE) if judged else None
+            row[f"spread_pass_{ax}"] = _spread_pass(ratio) if judged else None
             db = c[f"{label}_bias_{ax}_in"] - c[f"pipe_bias_{ax}_in"]
             row[f"bias_diff_{ax}_in"] = db if judged else np.nan
-            row[f"bias_pass_{ax}"] = bool(abs(db) <= BIAS_TOLERANCE_IN) if judged else None
+            row[f"bias_pass_{ax}"] = _bias_pass(db) if judged else None
         rows.append(row)
     return pd.DataFrame(rows)
 
@@ -729,7 +755,12 @@ def exact_model_misses(images, params, reps: int = 200, seed: int = 0) -> dict[s
     pred_sd = np.asarray(mo.predictive_sigma(params.outlier_scale), float)
     mix_mean = np.asarray(mo.mixture_mean(), float)
     det = held["detected"].to_numpy(bool)
-    groups = list(held.groupby(["cell", "side"], sort=False).indices.values())
+    # Per cell: its images, the detected ones judged, and the model's spread over them
+    # (fixed: the draws do not change which poses the pipeline detected).
+    cells = []
+    for idx in held.groupby(["cell", "side"], sort=False).indices.values():
+        dk = idx[det[idx]]
+        cells.append((idx, dk, model_cell_spread(pred_sd[dk], mix_mean[dk]) if len(dk) >= MIN_POSES else None))
     rng = np.random.default_rng(seed)
     fails = {k: 0.0 for k in ("detection", *(f"{c} {ax}" for ax in AXES for c in ("spread", "bias")))}
     clean = 0
@@ -740,23 +771,20 @@ def exact_model_misses(images, params, reps: int = 200, seed: int = 0) -> dict[s
         err = (np.where(branch[:, None], alt, mean)
                + sigma * np.where(out, scale, 1.0)[:, None] * rng.standard_normal(mean.shape))
         miss = 0
-        for idx in groups:
-            if abs(d_sim[idx].mean() - p_det[idx].mean()) > DETECTION_TOLERANCE:
+        for idx, dk, model_sd in cells:
+            if not _det_pass(d_sim[idx].mean() - p_det[idx].mean()):
                 fails["detection"] += 1
                 miss += 1
-            dk = idx[det[idx]]
-            if len(dk) < MIN_POSES:
+            if model_sd is None:
                 continue
-            m = mix_mean[dk]
-            model_sd = np.sqrt(np.mean(pred_sd[dk] ** 2, axis=0) + m.var(axis=0))
             sample = err[dk]
             ratio = model_sd / sample.std(axis=0, ddof=1)
-            bias = m.mean(axis=0) - sample.mean(axis=0)
+            bias_in = (mix_mean[dk].mean(axis=0) - sample.mean(axis=0)) / C.INCH
             for j, ax in enumerate(AXES):
-                if abs(ratio[j] - 1.0) > SPREAD_TOLERANCE:
+                if not _spread_pass(ratio[j]):
                     fails[f"spread {ax}"] += 1
                     miss += 1
-                if abs(bias[j]) > BIAS_TOLERANCE_IN * C.INCH:
+                if not _bias_pass(bias_in[j]):
                     fails[f"bias {ax}"] += 1
                     miss += 1
         clean += miss == 0

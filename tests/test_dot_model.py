@@ -298,12 +298,10 @@ def test_oversized_dot_bleeds_an_unevenly_lit_target():
 
 
 def test_oversize_constants_follow_the_camera_and_pipeline():
-    """The bloom constants are the CCD model's, the size test the pipeline's, the pair gap the pattern's."""
+    """The reaches solve the pipeline's size test and the pair's gap on the CCD model's bloom ellipse."""
     from asal_batch.sensing import ccd
 
     c, p = ccd.CCDParams(), P.PipelineParams()
-    assert N.BLOOM_PX_PER_FULLWELL == c.bloom_px_per_fullwell
-    assert N.BLOOM_COLUMN_STRETCH == c.bloom_column_stretch
     x = N.OVERSIZE_REACH_RADII
     assert (1.0 + x) * (1.0 + c.bloom_column_stretch * x) == pytest.approx(p.dot_size_range[1] ** 2)
     # The pair merges when blooms of PAIR_REACH_RADII (across the columns), stretched along

@@ -668,8 +668,8 @@ def _log_spread_ratios(params: N.NoiseModelParams, mo: Moments, groups: SpreadGr
     def group_mean(x):
         return jax.ops.segment_sum(x, groups.codes, n_groups + 1)[:n_groups] / cnt
 
-    # As validate.summarise_cells: mean predicted variance plus the variance
-    # of the predicted means over the group's poses.
+    # validate.model_cell_spread per group, in JAX (grouped, differentiable):
+    # mean predicted variance plus the variance of the predicted means.
     mean = mo.mixture_mean()
     var = group_mean(mo.predictive_sigma(params.outlier_scale) ** 2)
     var = var + jnp.maximum(group_mean(mean**2) - group_mean(mean) ** 2, 0.0)
@@ -941,8 +941,10 @@ def fit(batch: ImageBatch, start: N.NoiseModelParams | None = None, names: Seque
         return nll, sp
 
     def loss(x):
+        if not with_spread:
+            return negative_log_likelihood(build(x), batch, use_shape, mixture)
         nll, sp = terms(x)
-        return nll + spread_weight * sp if with_spread else nll
+        return nll + spread_weight * sp
 
     x0 = jnp.asarray([_to_free(nm, float(getattr(start, nm))) for nm in names], jnp.float32)
     sched = optax.cosine_decay_schedule(learning_rate, max(steps, 1), alpha=0.1)
@@ -1123,7 +1125,7 @@ def refine_spread(res: CalibrationResult, batch: ImageBatch, groups: SpreadGroup
 
 
 def cross_validate_spread_weight(table, weights: Sequence[float], fold_column: str = "range_in",
-                                 steps: int = 1500, learning_rate: float = 0.05, tolerance: float = 0.2,
+                                 steps: int = 1500, learning_rate: float = 0.05, tolerance: float | None = None,
                                  start: N.NoiseModelParams | None = None, progress: bool = False):
     """Choose the spread stage's weight by leave-one-fold-out cross-validation.
 
@@ -1139,7 +1141,8 @@ def cross_validate_spread_weight(table, weights: Sequence[float], fold_column: s
         steps: Adam steps of each stage.
         learning_rate: Peak learning rate.
         tolerance: A group-axis counts as matched when ``|sd_model /
-            sd_pipeline - 1| <= tolerance`` (the validation's criterion).
+            sd_pipeline - 1| <= tolerance``; None: the validation's
+            criterion (``asal_batch.validate.SPREAD_TOLERANCE``).
         start: Parameters to start from (defaults if None).
         progress: Print a line per fold.
 
@@ -1154,6 +1157,8 @@ def cross_validate_spread_weight(table, weights: Sequence[float], fold_column: s
     """
     import pandas as pd
 
+    if tolerance is None:
+        from asal_batch.validate import SPREAD_TOLERANCE as tolerance
     weights = [float(w) for w in weights]
     if any(w < 0.0 for w in weights):
         raise ValueError(f"spread weights must be >= 0, got {weights}")

@@ -61,6 +61,8 @@ import numpy as np
 
 from asal_batch import constants as C
 from asal_batch.sensing.camera import CameraIntrinsics, project, vector_to_camera, world_to_camera
+from asal_batch.sensing.ccd import CCDParams
+from asal_batch.sensing.pipeline import PipelineParams
 
 # ---------------------------------------------------------------------------
 # Quantities derived from constants.py (not parameters: they are the hardware)
@@ -102,18 +104,19 @@ _FAB_FIT_STREAM = 0x66616231
 #: of the 651 fit images whose brightest dot's exposure is 0.85-0.95 none is a
 #: 5-sigma centroid outlier; of those at 0.95-1.0, 17 % are.
 DOT_OUTLIER_WIDTH = 0.02
-#: Bloom reach per full well of excess charge [px]: ``CCDParams.bloom_px_per_fullwell``
-#: of :mod:`asal_batch.sensing.ccd`, the camera model the renders go through
-#: (tests/test_dot_model.py checks that the two agree).
-BLOOM_PX_PER_FULLWELL = 20.0
-#: Bloom reach along the CCD columns over that across them: ``CCDParams.bloom_column_stretch``.
-BLOOM_COLUMN_STRETCH = 1.5
+#: Bloom reach per full well of excess charge [px], and its stretch along the
+#: CCD columns: those of the camera model the renders go through.
+BLOOM_PX_PER_FULLWELL = float(CCDParams().bloom_px_per_fullwell)
+BLOOM_COLUMN_STRETCH = float(CCDParams().bloom_column_stretch)
 #: Bloom reach (across the columns), in dot radii, at which a dot fails the
-#: pipeline's size test: the blob's equivalent diameter passes
-#: ``PipelineParams.dot_size_range[1]`` = 2.5 dot diameters when ``(1 + x)
-#: (1 + 1.5 x) = 2.5^2``: x = 1.21.
-OVERSIZE_REACH_RADII = float((-2.5 + math.sqrt(2.5**2 - 4 * BLOOM_COLUMN_STRETCH * (1.0 - 2.5**2)))
-                             / (2 * BLOOM_COLUMN_STRETCH))
+#: pipeline's size test: the blob's equivalent diameter passes ``g`` =
+#: ``PipelineParams.dot_size_range[1]`` (2.5) dot diameters when ``(1 + x)
+#: (1 + k x) = g^2``, ``k`` the column stretch: x = 1.21.
+_SIZE_LIMIT = float(PipelineParams().dot_size_range[1])
+OVERSIZE_REACH_RADII = float((-(1.0 + BLOOM_COLUMN_STRETCH)
+                              + math.sqrt((1.0 + BLOOM_COLUMN_STRETCH) ** 2
+                                          - 4.0 * BLOOM_COLUMN_STRETCH * (1.0 - _SIZE_LIMIT**2)))
+                             / (2.0 * BLOOM_COLUMN_STRETCH))
 #: Bloom reach (across the columns), in dot radii, at which the closest pair
 #: merges: both blooms must cover half the gap (``BLEED_GAP / 2`` = 0.95
 #: radii) along the pair's direction, where the elliptical bloom reaches
