@@ -17,6 +17,66 @@ from asal_batch import constants as C  # noqa: E402
 CAMERAS = ("cam_l", "cam_r")
 
 
+#: Supersampling of the radiance renders (validation shooter, vision sensor,
+#: :func:`render_radiance`): each image pixel is the mean of an ``s x s``
+#: block of rendered pixels. A CCD pixel integrates the light over its area;
+#: the renderer's 4x multisampling resolves a dot's edge pixel to quarters of
+#: coverage only, and those steps move a dot's centroid with its sub-pixel
+#: position, a render error no camera has. Measured on the perfect-target
+#: cells of the 12 mm lens (60 poses, seed 2): 2 cut the pipeline's error
+#: spread by 25-55 % per axis at 5.75 and 7.5 in, at about twice the time per
+#: image. choice: 1 until the shipped calibration
+#: (``studies/validation_images.csv.gz``, rendered at 1) is rendered again.
+SUPERSAMPLE = 1
+#: Bracketed renders take a third, *fitted* take (:func:`bracketed_radiance`).
+#: choice: False until the shipped calibration is rendered again (it was
+#: rendered with the two-take bracket, whose terraces it carries).
+FITTED_TAKE = False
+
+
+def offscreen_renderer(model, width: int = C.IMAGE_WIDTH_PX, height: int = C.IMAGE_HEIGHT_PX,
+                       supersample: int | None = None):
+    """A ``mujoco.Renderer`` at ``supersample`` times the image size.
+
+    The model's offscreen buffer is grown to fit when needed.
+
+    Args:
+        model: Compiled ``mujoco.MjModel``.
+        width: Image width [px].
+        height: Image height [px].
+        supersample: Block size (:data:`SUPERSAMPLE` if None).
+
+    Returns:
+        The renderer; :func:`downsample` brings its frames to the image size.
+
+    Raises:
+        ValueError: For a supersample below 1.
+    """
+    import mujoco
+
+    ss = SUPERSAMPLE if supersample is None else int(supersample)
+    if ss < 1:
+        raise ValueError(f"supersample must be >= 1, got {supersample!r}")
+    g = model.vis.global_
+    g.offwidth, g.offheight = max(int(g.offwidth), width * ss), max(int(g.offheight), height * ss)
+    return mujoco.Renderer(model, height * ss, width * ss)
+
+
+def downsample(frame: np.ndarray, supersample: int) -> np.ndarray:
+    """Mean over ``supersample x supersample`` pixel blocks of an (sH, sW, ...) array (float32).
+
+    The block of image pixel (i, j) is rows ``s i .. s i + s - 1``: with a
+    vertical ``fovy`` the supersampled camera has the same intrinsics, and its
+    principal point ``((sW - 1) / 2, (sH - 1) / 2)`` maps to ``((W - 1) / 2, (H - 1) / 2)``.
+    """
+    a = np.asarray(frame, dtype=np.float32)
+    s = int(supersample)
+    if s == 1:
+        return a
+    h, w = a.shape[0] // s, a.shape[1] // s
+    return a.reshape(h, s, w, s, *a.shape[2:]).mean(axis=(1, 3))
+
+
 class housing_lights:
     """Context manager: only one camera housing's lights on while its camera renders.
 
@@ -166,16 +226,18 @@ def render_vap_view(plan, install_number: int, out_path: str | None = None, lens
 
 
 def render_radiance(model, data, headroom: float = 16.0, width: int = C.IMAGE_WIDTH_PX,
-                    height: int = C.IMAGE_HEIGHT_PX, cameras=CAMERAS) -> dict[str, np.ndarray]:
+                    height: int = C.IMAGE_HEIGHT_PX, cameras=CAMERAS,
+                    supersample: int | None = None, fitted: bool | None = None) -> dict[str, np.ndarray]:
     """Render linear RGB radiance (H, W, 3 float32) that may exceed the 8-bit white.
 
     MuJoCo clamps shading at 1.0 (255), which hides how far a saturated dot is
     over-exposed -- the quantity that sets how far a CCD blooms
     (:mod:`asal_batch.sensing.ccd`). Shading is linear in the light colours
     (no material here emits), so the frame is rendered twice, bracketed like
-    an HDR exposure: once as is, and once with every light (and the headlight)
-    dimmed by ``headroom``; clipped pixels of the first take the second's value
-    times ``headroom``. The model's lights are restored afterwards.
+    an HDR exposure (:func:`bracketed_radiance`): as is, and where that clips
+    with every light (and the headlight) dimmed, clipped pixels taking a
+    dimmed take's value times its dimming. The model's lights are restored
+    afterwards.
 
     Args:
         model: Compiled ``mujoco.MjModel``.
@@ -184,16 +246,31 @@ def render_radiance(model, data, headroom: float = 16.0, width: int = C.IMAGE_WI
         width: Image width [px].
         height: Image height [px].
         cameras: Camera names.
+        supersample: Render block per image pixel (:data:`SUPERSAMPLE` if None).
+        fitted: Fitted third take (:data:`FITTED_TAKE` if None).
 
     Returns:
         ``{camera: radiance}``, 1.0 = what an unclamped render shows as 255.
     """
     if not headroom >= 1.0:
         raise ValueError(f"headroom must be >= 1, got {headroom!r}")
-    normal = render_cameras(model, data, width, height, cameras)
-    with dimmed_lights(model, headroom):
-        dim = render_cameras(model, data, width, height, cameras)
-    return {cam: merge_bracket(normal[cam], dim[cam], headroom) for cam in cameras}
+    import mujoco
+
+    out = {}
+    ss = SUPERSAMPLE if supersample is None else int(supersample)
+    with offscreen_renderer(model, width, height, ss) as renderer:
+        opt = mujoco.MjvOption()
+        opt.geomgroup[3] = 0
+        opt.sitegroup[:] = 0
+
+        def shoot(cam):
+            with housing_lights(model, cam):
+                renderer.update_scene(data, camera=cam, scene_option=opt)
+                return renderer.render().copy()
+
+        for cam in cameras:
+            out[cam] = bracketed_radiance(lambda c=cam: shoot(c), model, headroom, ss, fitted)
+    return out
 
 
 class dimmed_lights:
@@ -223,32 +300,96 @@ class dimmed_lights:
         return False
 
 
-def merge_bracket(normal: np.ndarray, dim: np.ndarray | None, headroom: float) -> np.ndarray:
-    """Radiance from a normal 8-bit take and one dimmed by ``headroom`` (None: nothing clipped)."""
-    lo = normal.astype(np.float32) / 255.0
-    if dim is None:
-        return lo
-    # A channel at (or next to) 255 may be clamped: take the dimmed render there.
-    return np.where(normal >= 254, dim.astype(np.float32) * (headroom / 255.0), lo)
+#: 8-bit level from which a take's pixel counts as clipped (the renderer
+#: clamps at 255; 254 leaves a level for rounding).
+CLIP_DN = 254
+#: Dimming of the fitted take over the dimmed take's bound on the peak
+#: radiance. choice: 1.02, a 2 % margin so that the fitted take does not clip.
+FITTED_TAKE_MARGIN = 1.02
 
 
-def bracketed_radiance(shoot, model, headroom: float = 16.0) -> np.ndarray:
-    """Radiance of one camera from a render function, the dimmed take only if the first clips.
+def bracketed_radiance(shoot, model, headroom: float = 16.0, supersample: int = 1,
+                       fitted: bool | None = None) -> np.ndarray:
+    """Radiance of one camera from a render function, bracketed like an HDR exposure.
+
+    1. The take as lit. Nothing clipped: that is the radiance.
+    2. Else a take with every light dimmed by ``headroom``: it bounds the
+       peak radiance ``p`` to one of its 8-bit levels (``headroom / 255``).
+    3. Then, if that take did not clip, a *fitted* take dimmed by
+       ``p * FITTED_TAKE_MARGIN``: its 8-bit levels are ``p / 255`` apart.
+
+    Without the fitted take (``fitted`` False, the two-take bracket the
+    shipped calibration was rendered with) the pixels at 255 of the first
+    take take the ``headroom`` take's value and the rest the first take's.
+
+    Why the fitted take: the ``headroom`` take alone quantises a saturated
+    dot's radiance to ``headroom / 255`` (6 % of white at 16), which turns the
+    smooth fall-off of the light over a dot into flat terraces whose edges
+    jump with the pose -- a centroid error of a tenth of a pixel that no
+    camera has. Each pixel takes the least-dimmed take in which neither it
+    nor any of its 8 neighbours clipped: an edge pixel of a saturated dot is
+    antialiased from samples that were clamped before the resolve, so its
+    value in a clipped take is too low even though the pixel itself is not
+    at 255.
 
     Args:
         shoot: Callable returning the camera's (H, W, 3) uint8 render at the model's lights.
         model: The model whose lights :class:`dimmed_lights` dims.
-        headroom: Largest representable radiance, in units of the 8-bit white.
+        headroom: Dimming of the second take: the largest representable
+            radiance, in units of the 8-bit white.
+        supersample: Block size of ``shoot``'s frames (:func:`offscreen_renderer`):
+            the takes are merged at their own size, then downsampled (:func:`downsample`).
+        fitted: Take the fitted third take (:data:`FITTED_TAKE` if None).
 
     Returns:
         (H, W, 3) float32 radiance, 1.0 = 8-bit white.
     """
+    return downsample(_bracket(shoot, model, headroom, FITTED_TAKE if fitted is None else bool(fitted)),
+                      supersample)
+
+
+def _bracket(shoot, model, headroom: float, fitted: bool) -> np.ndarray:
     normal = shoot()
-    if not (normal >= 254).any():
-        return merge_bracket(normal, None, headroom)
+    if not (normal >= CLIP_DN).any():
+        return merge_takes([(normal, 1.0)])
     with dimmed_lights(model, headroom):
         dim = shoot()
-    return merge_bracket(normal, dim, headroom)
+    if not fitted:
+        lo = normal.astype(np.float32) / 255.0
+        return np.where(normal >= CLIP_DN, dim.astype(np.float32) * (headroom / 255.0), lo)
+    takes = [(normal, 1.0)]
+    if not (dim >= CLIP_DN).any():
+        fit = (float(dim.max()) + 1.0) * headroom / 255.0 * FITTED_TAKE_MARGIN
+        if 1.0 < fit < headroom:
+            with dimmed_lights(model, fit):
+                takes.append((shoot(), fit))
+    takes.append((dim, float(headroom)))
+    return merge_takes(takes)
+
+
+def merge_takes(takes) -> np.ndarray:
+    """Merge bracketed takes into one radiance (see :func:`bracketed_radiance`).
+
+    Args:
+        takes: ``[(uint8 (H, W, 3) render, dimming), ...]`` from the least to
+            the most dimmed; the last take serves every pixel the others cannot.
+
+    Returns:
+        (H, W, 3) float32 radiance, 1.0 = 8-bit white.
+    """
+    import cv2
+
+    img, h = takes[-1]
+    out = img.astype(np.float32) * np.float32(h) / np.float32(255.0)
+    todo = np.ones(img.shape[:2], dtype=bool)
+    for img, h in takes[:-1]:
+        clipped = (np.asarray(img) >= CLIP_DN).any(axis=-1).astype(np.uint8)
+        usable = todo & ~cv2.dilate(clipped, np.ones((3, 3), np.uint8)).astype(bool)
+        out[usable] = img[usable].astype(np.float32) * np.float32(h) / np.float32(255.0)
+        todo &= ~usable
+        if not todo.any():
+            break
+    return out
 
 
 # ---------------------------------------------------------------------------

@@ -191,13 +191,21 @@ class InstallShooter:
             of its node (paper §7) and whose right camera sees its own only.
         lens: ``"12mm"`` or ``"6mm"``.
         shadows: Let the housing lights cast shadows (about 4x slower).
+        supersample: Render block per image pixel
+            (:data:`asal_batch.render.SUPERSAMPLE` if None).
+        fitted_take: Bracket over-white frames with the fitted third take
+            (:data:`asal_batch.render.FITTED_TAKE` if None).
     """
 
     def __init__(self, plan, install: int = DEFAULT_INSTALL, lens: str = C.DEFAULT_LENS,
-                 shadows: bool = False):
+                 shadows: bool = False, supersample: int | None = None, fitted_take: bool | None = None):
         import mujoco
 
+        from asal_batch.render import FITTED_TAKE, SUPERSAMPLE
+
         self.plan = plan
+        self.supersample = SUPERSAMPLE if supersample is None else int(supersample)
+        self.fitted_take = FITTED_TAKE if fitted_take is None else bool(fitted_take)
         self.install = int(install)
         self.lens = lens
         self.scene = build_install_scene(plan, self.install, lens=lens)
@@ -317,17 +325,15 @@ class InstallShooter:
 
     # -- rendering --------------------------------------------------------------
     def _render(self, cam: str) -> np.ndarray:
-        import mujoco
-
-        from asal_batch.render import housing_lights
+        from asal_batch.render import housing_lights, offscreen_renderer
 
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, C.IMAGE_HEIGHT_PX, C.IMAGE_WIDTH_PX)
+            self._renderer = offscreen_renderer(self.model, supersample=self.supersample)
         with housing_lights(self.model, cam):
             self._renderer.update_scene(self.data, camera=cam, scene_option=self._opt)
             return self._renderer.render().copy()
 
-    def radiance(self, side: str, headroom: float = 16.0) -> np.ndarray:
+    def radiance(self, side: str, headroom: float = 16.0, fitted: bool | None = None) -> np.ndarray:
         """Linear radiance (H, W, 3) of a camera, values above 8-bit white kept.
 
         As :func:`asal_batch.render.render_radiance` (bracketed second take with
@@ -336,7 +342,8 @@ class InstallShooter:
         """
         from asal_batch.render import bracketed_radiance
 
-        return bracketed_radiance(lambda: self._render(f"cam_{side}"), self.model, headroom)
+        return bracketed_radiance(lambda: self._render(f"cam_{side}"), self.model, headroom, self.supersample,
+                                  self.fitted_take if fitted is None else fitted)
 
     def close(self) -> None:
         """Free the renderer (its GL context)."""
@@ -363,7 +370,8 @@ def _frame_from_dots(dots: np.ndarray) -> dict[str, np.ndarray]:
     return {"centre": centre, "u": u, "v": v, "normal": np.cross(u, v), "dots": dots.copy()}
 
 
-def make_shooter(plan, install: int = DEFAULT_INSTALL, lens: str = C.DEFAULT_LENS):
+def make_shooter(plan, install: int = DEFAULT_INSTALL, lens: str = C.DEFAULT_LENS,
+                 shooter: InstallShooter | None = None):
     """A cached renderer of an install at (range [in], intensity, yaw [deg]).
 
     The helper of the pipeline tests (tests/test_vision_pipeline.py): the tool
@@ -374,6 +382,8 @@ def make_shooter(plan, install: int = DEFAULT_INSTALL, lens: str = C.DEFAULT_LEN
         plan: The resolved assembly plan.
         install: Install number.
         lens: Lens key.
+        shooter: An :class:`InstallShooter` of that install and lens to use
+            (a new one if None); its targets are set perfect.
 
     Returns:
         ``shoot(range_in, intensity, yaw_deg=0.0) -> dict`` with ``scene``,
@@ -383,7 +393,13 @@ def make_shooter(plan, install: int = DEFAULT_INSTALL, lens: str = C.DEFAULT_LEN
         expectations of every receptacle of that node, from the true camera
         pose; the own one named ``"own"``).
     """
-    shooter = InstallShooter(plan, install, lens)
+    if shooter is None:
+        shooter = InstallShooter(plan, install, lens)
+    elif (shooter.install, shooter.lens) != (int(install), lens):
+        raise ValueError(f"shooter renders install {shooter.install} with the {shooter.lens} lens, "
+                         f"not install {install} with {lens}")
+    for side in shooter.sides:
+        shooter.set_fabrication(side)
 
     @functools.cache
     def _shoot(range_in: float, intensity: float, yaw_deg: float = 0.0):
@@ -421,7 +437,8 @@ def _rotation(rx: float, ry: float, rz: float) -> np.ndarray:
     return mz @ my @ mx
 
 
-def _image_rows(shooter: InstallShooter, cell: Cell, cell_index: int, image: int, seed: int) -> list[dict]:
+def _image_rows(shooter: InstallShooter, cell: Cell, cell_index: int, image: int, seed: int,
+                pipeline: P.PipelineParams | None = None) -> list[dict]:
     """Render one perturbed pose of a cell (both cameras) and run the pipeline on each image."""
     from asal_batch.sensing import ccd
     from asal_batch.sensing.noise import target_angles
@@ -461,7 +478,7 @@ def _image_rows(shooter: InstallShooter, cell: Cell, cell_index: int, image: int
         t1 = time.perf_counter()
         img = ccd.expose(rad, rng=ccd_rng)
         t2 = time.perf_counter()
-        res = P.estimate_pose(img, cell.lens, expected=expected)
+        res = P.estimate_pose(img, cell.lens, expected=expected, params=pipeline or P.PipelineParams())
         t3 = time.perf_counter()
         ei = res.patterns[res.chosen].expected_index if res.ok and res.chosen >= 0 else -1
         own = bool(res.ok and ei >= 0 and expected[ei].name == "own")
@@ -497,8 +514,31 @@ def _image_rows(shooter: InstallShooter, cell: Cell, cell_index: int, image: int
     return rows
 
 
+def _count(cell: Cell, images_per_cell: int, held_out_images: int | None) -> int:
+    return int(held_out_images) if held_out_images and cell.split == "held_out" else int(images_per_cell)
+
+
+#: Per-process shooters of the rendering workers (one GL context per lens and process).
+_WORKER_SHOOTERS: dict = {}
+
+
+def _render_cell(task) -> list[dict]:
+    """Worker: every image of one cell (its global index keeps the draws of a one-process run)."""
+    cell, ci, n, seed, plan, install, supersample, fitted_take, pipeline = task
+    key = (cell.lens, install, supersample, fitted_take)
+    if key not in _WORKER_SHOOTERS:
+        _WORKER_SHOOTERS[key] = InstallShooter(plan, install, cell.lens, supersample=supersample,
+                                               fitted_take=fitted_take)
+    rows = []
+    for k in range(n):
+        rows.extend(_image_rows(_WORKER_SHOOTERS[key], cell, ci, k, seed, pipeline))
+    return rows
+
+
 def render_images(cells: Sequence[Cell], images_per_cell: int, seed: int = 0, progress: bool = True,
-                  plan=None, install: int = DEFAULT_INSTALL, held_out_images: int | None = None):
+                  plan=None, install: int = DEFAULT_INSTALL, held_out_images: int | None = None,
+                  workers: int = 1, supersample: int | None = None, fitted_take: bool | None = None,
+                  pipeline: P.PipelineParams | None = None):
     """Render, expose and run the pipeline on every image of the grid.
 
     Args:
@@ -510,35 +550,66 @@ def render_images(cells: Sequence[Cell], images_per_cell: int, seed: int = 0, pr
         plan: Assembly plan (the default plan if None).
         install: Install number.
         held_out_images: Poses per held-out cell (``images_per_cell`` if None).
+        workers: Rendering processes. Every draw depends on (seed, cell,
+            image) only, so the table is the same for any number of workers.
+        supersample: Render block per image pixel
+            (:data:`asal_batch.render.SUPERSAMPLE` if None).
+        fitted_take: Fitted third bracket take
+            (:data:`asal_batch.render.FITTED_TAKE` if None).
+        pipeline: Pipeline parameters (the defaults if None).
 
     Returns:
         ``(images, wall_s)``: the per-image DataFrame and the loop's wall time.
+
+    Raises:
+        ValueError: For ``workers < 1``.
     """
     import pandas as pd
     from tqdm import tqdm
 
+    if int(workers) < 1:
+        raise ValueError(f"workers must be >= 1, got {workers!r}")
     if plan is None:
         from asal_batch.truss.script import load_plan
 
         plan = load_plan()
-    rows: list[dict] = []
-    shooters: dict[str, InstallShooter] = {}
-    t0 = time.perf_counter()
-    try:
-        def count(cell):
-            return int(held_out_images) if held_out_images and cell.split == "held_out" else int(images_per_cell)
+    from asal_batch import render as R
 
-        with tqdm(total=sum(count(c) for c in cells), desc="render+ccd+pipeline", unit="pose",
-                  file=sys.stderr, disable=not progress) as bar:
-            for ci, cell in enumerate(cells):
-                if cell.lens not in shooters:
-                    shooters[cell.lens] = InstallShooter(plan, install, cell.lens)
-                for k in range(count(cell)):
-                    rows.extend(_image_rows(shooters[cell.lens], cell, ci, k, seed))
-                    bar.update(1)
-    finally:
-        for sh in shooters.values():
-            sh.close()
+    # Resolved here, so that spawned workers render as this process would.
+    supersample = R.SUPERSAMPLE if supersample is None else int(supersample)
+    fitted_take = R.FITTED_TAKE if fitted_take is None else bool(fitted_take)
+    rows: list[dict] = []
+    t0 = time.perf_counter()
+    total = sum(_count(c, images_per_cell, held_out_images) for c in cells)
+    with tqdm(total=total, desc="render+ccd+pipeline", unit="pose", file=sys.stderr, disable=not progress) as bar:
+        if int(workers) == 1:
+            shooters: dict[str, InstallShooter] = {}
+            try:
+                for ci, cell in enumerate(cells):
+                    if cell.lens not in shooters:
+                        shooters[cell.lens] = InstallShooter(plan, install, cell.lens, supersample=supersample,
+                                                             fitted_take=fitted_take)
+                    for k in range(_count(cell, images_per_cell, held_out_images)):
+                        rows.extend(_image_rows(shooters[cell.lens], cell, ci, k, seed, pipeline))
+                        bar.update(1)
+            finally:
+                for sh in shooters.values():
+                    sh.close()
+        else:
+            import concurrent.futures as cf
+            import multiprocessing as mp
+
+            tasks = [(cell, ci, _count(cell, images_per_cell, held_out_images), seed, plan, install, supersample,
+                      fitted_take, pipeline) for ci, cell in enumerate(cells)]
+            # spawn: a GL context does not survive a fork.
+            done: dict[int, list[dict]] = {}
+            with cf.ProcessPoolExecutor(int(workers), mp_context=mp.get_context("spawn")) as pool:
+                futures = {pool.submit(_render_cell, t): t for t in tasks}
+                for fut in cf.as_completed(futures):
+                    done[futures[fut][1]] = fut.result()
+                    bar.update(futures[fut][2])
+            for ci in sorted(done):  # the one-process order
+                rows.extend(done[ci])
     return pd.DataFrame(rows), time.perf_counter() - t0
 
 
@@ -1136,7 +1207,8 @@ def matched_comparison_section(out_dir, quick: bool, seed: int, plan=None, progr
 # ---------------------------------------------------------------------------
 def run_validation(out_dir, quick: bool = False, seed: int = 0, progress: bool = True,
                    images_per_cell: int | None = None, grid: str | None = None, steps: int = 1500,
-                   plan=None, matched: bool | None = None, spread_weight: float | None = None) -> dict:
+                   plan=None, matched: bool | None = None, spread_weight: float | None = None,
+                   workers: int = 1) -> dict:
     """Run the validation study and write its report.
 
     Args:
@@ -1154,6 +1226,7 @@ def run_validation(out_dir, quick: bool = False, seed: int = 0, progress: bool =
         spread_weight: Weight of the calibration's spread stage
             (:func:`asal_batch.sensing.calibrate.calibrate`); None: its default,
             0: maximum likelihood only.
+        workers: Rendering processes (:func:`render_images`).
 
     Returns:
         Dict with ``out_dir``, ``files`` (written, relative), ``n_images``,
@@ -1184,7 +1257,7 @@ def run_validation(out_dir, quick: bool = False, seed: int = 0, progress: bool =
         plan = load_plan()
     n_held = max(n_per, int(GRIDS[preset].get("held_out_images", 0)))
     images, wall = render_images(cells_grid, n_per, seed=seed, progress=progress, plan=plan,
-                                 held_out_images=n_held)
+                                 held_out_images=n_held, workers=workers)
     if matched is None:
         matched = preset != "tiny"
     header = (f"Grid `{preset}`: {len(cells_grid)} cells x {n_per} poses ({n_held} per held-out cell) x "
@@ -1321,6 +1394,8 @@ def add_validate_arguments(p) -> None:
     p.add_argument("--spread-weight", metavar="W", type=float, default=None,
                    help="weight of the calibration's spread stage (default: the cross-validated "
                         "asal_batch.sensing.calibrate.SPREAD_WEIGHT; 0: maximum likelihood only)")
+    p.add_argument("--workers", metavar="N", type=int, default=1,
+                   help="rendering processes (default 1; the images are the same for any N)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -1330,9 +1405,12 @@ def run_validate(args) -> int:
         raise ValueError(f"--images-per-cell must be >= 1, got {args.images_per_cell}")
     if args.spread_weight is not None and args.spread_weight < 0:
         raise ValueError(f"--spread-weight must be >= 0, got {args.spread_weight}")
+    if args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
     t0 = time.perf_counter()
     res = run_validation(args.out, quick=args.quick, seed=args.seed, progress=not args.no_progress,
-                         images_per_cell=args.images_per_cell, spread_weight=args.spread_weight)
+                         images_per_cell=args.images_per_cell, spread_weight=args.spread_weight,
+                         workers=args.workers)
     print(f"validation: {res['n_images']} images ({res['images_per_s']:.2f} images/s), "
           f"{time.perf_counter() - t0:.0f} s; report in {res['out_dir']}")
     for k, (p, n) in res["acceptance"].items():

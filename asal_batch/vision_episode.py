@@ -60,6 +60,7 @@ from asal_batch.render import (  # noqa: E402
     bracketed_radiance,
     displace_target,
     housing_lights,
+    offscreen_renderer,
     scale_lights,
     target_geoms,
 )
@@ -228,7 +229,7 @@ def _render(vs: VisionScene, width: int, height: int, headroom: float = 16.0) ->
     import mujoco
 
     if vs.renderer is None:
-        vs.renderer = mujoco.Renderer(vs.model, height, width)
+        vs.renderer = offscreen_renderer(vs.model, width, height)
     r = vs.renderer
     opt = mujoco.MjvOption()
     opt.geomgroup[3] = 0
@@ -240,7 +241,8 @@ def _render(vs: VisionScene, width: int, height: int, headroom: float = 16.0) ->
             r.update_scene(vs.data, camera=cam, scene_option=opt)
             return r.render().copy()
 
-    return [bracketed_radiance(lambda c=cam, s=side: shoot(c, s), m, headroom) for side, cam in zip("lr", vs.cam_ids)]
+    ss = vs.renderer.height // height
+    return [bracketed_radiance(lambda c=cam, s=side: shoot(c, s), m, headroom, ss) for side, cam in zip("lr", vs.cam_ids)]
 
 
 def _dots(view) -> np.ndarray:

@@ -30,14 +30,34 @@ def plan():
 
 
 @pytest.fixture(scope="session")
-def truss_runs(plan):
+def runner(plan):
+    """One :class:`asal_batch.runner.Runner` for the session: its compiled batch
+    functions (one per batch shape and plant) are shared by every test module."""
+    from asal_batch.runner import Runner
+
+    return Runner(plan)
+
+
+@pytest.fixture(scope="session")
+def install5_shooter(plan):
+    """One 12 mm :class:`asal_batch.validate.InstallShooter` of install 5 for the session
+    (one scene compile and one GL context; tests set the pose, lights and fabrication
+    they need)."""
+    from asal_batch.validate import InstallShooter
+
+    shooter = InstallShooter(plan, 5, "12mm")
+    yield shooter
+    shooter.close()
+
+
+@pytest.fixture(scope="session")
+def truss_runs(plan, runner):
     """``go(**config_changes)``: every install of the truss twice (204 episodes, seed 0,
     one batch shape so one compile), cached per configuration for the whole session
     (the paper-claim and tolerance-sensitivity tests share the baseline run)."""
     from asal_batch.episode import EpisodeConfig
-    from asal_batch.runner import Runner, run_episodes
+    from asal_batch.runner import run_episodes
 
-    runner = Runner(plan)
     cache = {}
 
     def go(**changes):

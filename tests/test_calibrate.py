@@ -203,6 +203,21 @@ def test_tiny_rendered_grid_calibrates_and_reports(tmp_path, plan):
     assert "Matched episodes" in (tmp_path / "report.md").read_text()
 
 
+def test_rendering_workers_give_the_same_images(plan):
+    """Every draw depends on (seed, cell, image) only: two rendering processes give the one-process table."""
+    from asal_batch.validate import build_grid, render_images
+
+    cells = build_grid("tiny")
+    one, _ = render_images(cells, 1, seed=SEED, progress=False, plan=plan)
+    two, _ = render_images(cells, 1, seed=SEED, progress=False, plan=plan, workers=2)
+    cols = [c for c in one.columns if not c.startswith("t_")]  # the per-image timings differ
+    import pandas as pd
+
+    pd.testing.assert_frame_equal(one[cols], two[cols])
+    with pytest.raises(ValueError, match="workers"):
+        render_images(cells, 1, progress=False, plan=plan, workers=0)
+
+
 #: A dot-level model to recover: centroid noise, an apparent dot plane
 #: 0.3 mm back, 5 % outliers (small enough that the pipeline limit rejects
 #: none of them), housing-light exposure.

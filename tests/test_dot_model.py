@@ -189,7 +189,7 @@ def test_housing_light_exposure():
     assert 0.9 * math.log(2.0) < float(dbl.centre) < math.log(2.0)
 
 
-def test_exposure_matches_the_rendered_lights(plan):
+def test_exposure_matches_the_rendered_lights(install5_shooter):
     """The model's per-dot exposures are the render's dot radiance (install 5, both sides, 12 and 7.5 in).
 
     Rendered radiance of each dot (mean over the inner 60 % of its image disc,
@@ -197,28 +197,28 @@ def test_exposure_matches_the_rendered_lights(plan):
     model's reference (exposure 1) within 3 % for every dot; the centre law
     (``exposure_model`` = 0) misses by up to 20 % here.
     """
-    from asal_batch.validate import InstallShooter
-
     ref = float(N.reference_radiance())
     f = C.focal_px("12mm")
     yy, xx = np.mgrid[0:C.IMAGE_HEIGHT_PX, 0:C.IMAGE_WIDTH_PX]
     ratios = []
-    with InstallShooter(plan, 5, "12mm") as sh:
-        sh.set_intensity(1.0)
-        for range_in in (12.0, 7.5):
-            sh.set_pose(sh.tool_pose(range_in))
-            for side in sh.sides:
-                rad = sh.radiance(side).mean(axis=2)
-                fr = sh.target_frame(side)
-                pos, rot = sh.camera(side)
-                p_c, u_c, v_c = (fr["centre"] - pos) @ rot, fr["u"] @ rot, fr["v"] @ rot
-                log_dots, _ = N.dot_log_exposures(jnp.asarray(p_c), jnp.asarray(u_c), jnp.asarray(v_c), 1.0)
-                for j, d in enumerate(sh.dots_camera(side)):
-                    x = f * d[0] / d[2] + (C.IMAGE_WIDTH_PX - 1) / 2
-                    y = f * d[1] / d[2] + (C.IMAGE_HEIGHT_PX - 1) / 2
-                    r_px = 0.5 * f * C.TARGET_DOT_DIAMETER_IN * INCH / d[2]
-                    disc = (xx - x) ** 2 + (yy - y) ** 2 < (0.6 * r_px) ** 2
-                    ratios.append(float(rad[disc].mean()) / math.exp(float(log_dots[j])))
+    sh = install5_shooter
+    sh.set_intensity(1.0)
+    for side in sh.sides:
+        sh.set_fabrication(side)  # perfect targets, whatever an earlier test left
+    for range_in in (12.0, 7.5):
+        sh.set_pose(sh.tool_pose(range_in))
+        for side in sh.sides:
+            rad = sh.radiance(side).mean(axis=2)
+            fr = sh.target_frame(side)
+            pos, rot = sh.camera(side)
+            p_c, u_c, v_c = (fr["centre"] - pos) @ rot, fr["u"] @ rot, fr["v"] @ rot
+            log_dots, _ = N.dot_log_exposures(jnp.asarray(p_c), jnp.asarray(u_c), jnp.asarray(v_c), 1.0)
+            for j, d in enumerate(sh.dots_camera(side)):
+                x = f * d[0] / d[2] + (C.IMAGE_WIDTH_PX - 1) / 2
+                y = f * d[1] / d[2] + (C.IMAGE_HEIGHT_PX - 1) / 2
+                r_px = 0.5 * f * C.TARGET_DOT_DIAMETER_IN * INCH / d[2]
+                disc = (xx - x) ** 2 + (yy - y) ** 2 < (0.6 * r_px) ** 2
+                ratios.append(float(rad[disc].mean()) / math.exp(float(log_dots[j])))
     ratios = np.array(ratios)
     assert np.max(np.abs(ratios / ref - 1.0)) < 0.03, ratios / ref
 

@@ -20,13 +20,6 @@ CAPTURE_COLS = [f"capture_err_{a}_{s}_in" for s in "lr" for a in "xyz"]
 
 
 @pytest.fixture(scope="module")
-def runner(plan):
-    from asal_batch.runner import Runner
-
-    return Runner(plan)
-
-
-@pytest.fixture(scope="module")
 def mjx_batch(runner):
     return runner.run_batch(EpisodeConfig(), ROWS, EPISODES, seed=0, point=0, backend="mjx")
 

@@ -93,3 +93,41 @@ def test_cli_render_writes_png(plan, tmp_path):
     out = tmp_path / "v.png"
     assert cli.main(["truss", "--render", "8", "--out", str(out)]) == 0
     assert out.is_file() and out.stat().st_size > 10_000
+
+
+
+def test_supersampled_render_keeps_the_camera(plan):
+    """A 2x2-supersampled radiance puts install 5's dots where the plain render does.
+
+    Each image pixel is a block of the 2x render (render.downsample); a block
+    misplaced by one rendered pixel would move every dot by half an image
+    pixel. Tolerance: 0.1 px per dot (the plain render's 4x multisampling
+    alone moves a centroid by ~0.02 px).
+    """
+    from asal_batch.render import render_radiance
+
+    scene = build_install_scene(plan, 5)
+    model, data = scene.compile()
+    for cam in ("cam_l", "cam_r"):
+        dots = {}
+        for ss in (1, 2):
+            rad = render_radiance(model, data, cameras=(cam,), supersample=ss)[cam]
+            img = np.clip(np.rint(rad * 255.0), 0, 255).astype(np.uint8)
+            expected = _own_target_dots(scene, model, data, cam[-1])
+            blobs = bright_blobs(img, THRESHOLD)
+            d = np.linalg.norm(expected[:, None] - blobs[None], axis=-1)
+            assert (d.min(axis=1) <= MATCH_PX).all(), f"{cam} x{ss}: a dot of its target not found"
+            dots[ss] = blobs[d.argmin(axis=1)]
+        shift = np.abs(dots[2] - dots[1]).max()
+        assert shift < 0.1, f"{cam}: supersampled dots {shift:.3f} px from the plain render's"
+
+
+def test_downsample_averages_blocks():
+    """Image pixel (i, j) is the mean of rendered rows 2i..2i+1, columns 2j..2j+1."""
+    from asal_batch.render import downsample
+
+    hi = np.arange(4 * 6 * 3, dtype=np.float32).reshape(4, 6, 3)
+    lo = downsample(hi, 2)
+    assert lo.shape == (2, 3, 3)
+    np.testing.assert_allclose(lo[1, 2], hi[2:4, 4:6].mean(axis=(0, 1)))
+    assert np.array_equal(downsample(hi, 1), hi)

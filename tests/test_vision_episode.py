@@ -24,13 +24,6 @@ POS_TOL_IN = 0.05
 RANGE_TOL_IN = 0.25
 
 
-@pytest.fixture(scope="module")
-def runner(plan):
-    from asal_batch.runner import Runner
-
-    return Runner(plan)
-
-
 def _vision(plan, runner, cfg, episodes=1):
     from asal_batch.vision_episode import run_vision_episodes
 

@@ -40,11 +40,9 @@ def _variable(range_in: float) -> float:
 
 
 @pytest.fixture(scope="module")
-def shoot(plan):
-    """Module-wide cached :func:`asal_batch.validate.make_shooter` (install 5, 12 mm)."""
-    shooter = make_shooter(plan, INSTALL)
-    yield shooter
-    shooter.shooter.close()
+def shoot(plan, install5_shooter):
+    """Module-wide cached :func:`asal_batch.validate.make_shooter` on the session's install-5 shooter."""
+    return make_shooter(plan, INSTALL, shooter=install5_shooter)
 
 
 def _rgb8(radiance: np.ndarray) -> np.ndarray:
@@ -222,6 +220,71 @@ def test_dot_cut_by_the_image_border_is_rejected():
 def _disc(level: float, radius: float = 10.0, size: int = 121) -> np.ndarray:
     yy, xx = np.mgrid[:size, :size] - size // 2
     return np.where(xx**2 + yy**2 <= radius**2, level, 0.0).astype(np.float32)
+
+
+def test_bracketed_radiance_is_linear_over_white(shoot):
+    """With the fitted take, over-white radiance is the light's, not terraces of the dimmed take.
+
+    (render.bracketed_radiance, ``fitted=True``; the default two-take bracket,
+    kept for the shipped calibration, leaves the terraces.)
+
+    Shading is linear in the lights: the 12 mm right camera at 7.5 in with
+    intensity 1.0 (dots up to ~2.6x white) must equal, where it is over
+    white, 4x the same view at 0.25 (nothing clipped), the room light (not
+    scaled by the housing intensity) taken once. Tolerance: RMS 0.02 of
+    white. Measured: 0.016 with the fitted take (its 8-bit step is ~2.6/255,
+    the reference's 4/255); 0.025 from the headroom-16 take alone, whose
+    levels are 16/255 = 0.063 apart.
+    """
+    sh = shoot.shooter
+    sh.set_pose(sh.tool_pose(7.5))
+    takes = {}
+    for level in (0.0, 0.25, 1.0):
+        sh.set_intensity(level)
+        takes[level] = sh.radiance("r", fitted=True)
+    room, lo, hi = takes[0.0], takes[0.25], takes[1.0]
+    assert lo.max() < 254 / 255  # the reference clipped nowhere
+    assert hi.max() > 1.5  # the test view is over white
+    linear = room + 4.0 * (lo - room)
+    over = linear > 1.05  # over white, clear of the reference's rounding
+    assert over.sum() > 1000
+    rms = float(np.sqrt(np.mean((hi[over] - linear[over]) ** 2)))
+    assert rms < 0.02, f"bracketed radiance off the linear one by RMS {rms:.4f} of white"
+
+
+def _coverage_disc(cx: float, cy: float, r: float = 9.0, n: int = 64, ss: int = 8, peak: float = 200.0):
+    """8-bit image of a disc whose edge pixels carry their area coverage (8 x 8 samples)."""
+    o = (np.arange(ss) + 0.5) / ss - 0.5
+    yy, xx = np.mgrid[0:n, 0:n]
+    cov = np.zeros((n, n))
+    for dy in o:
+        for dx in o:
+            cov += (xx + dx - cx) ** 2 + (yy + dy - cy) ** 2 <= r * r
+    return np.clip(np.rint(cov / ss**2 * peak), 0, 255).astype(np.uint8)
+
+
+def test_centroid_window_removes_pixel_locking():
+    """A grey-weighted window centroid is linear in edge coverage; weighting above a high threshold is not.
+
+    40 discs (radius 9 px, peak 200 DN) at random sub-pixel centres (seed 3),
+    threshold 100 DN (half the peak, as Otsu's is when lit structure is in
+    view). Measured RMS centroid error: 0.024 px weighted above the threshold,
+    0.0022 px with a 2 px window. Tolerances: above 0.01 px and below 0.005 px.
+    """
+    import dataclasses
+
+    rng = np.random.default_rng(3)
+    errs = {0: [], 2: []}
+    for _ in range(40):
+        centre = 32 + rng.uniform(-0.5, 0.5, 2)
+        img = _coverage_disc(*centre)
+        for win in errs:
+            pp = dataclasses.replace(P.PipelineParams(), otsu=False, min_threshold=100.0, centroid_window_px=win)
+            (blob,) = [b for b in P.find_blobs(img, pp)[0] if b.accepted]
+            errs[win].append(blob.centroid - centre)
+    rms = {win: float(np.sqrt(np.mean(np.square(e)))) for win, e in errs.items()}
+    assert rms[0] > 0.01, rms
+    assert rms[2] < 0.005, rms
 
 
 def test_ccd_saturates_and_blooms_with_overexposure():

@@ -117,6 +117,16 @@ class PipelineParams:
             one the pattern's size predicts (0.25 in per 1.4 in of u side).
             choice: (0.5, 2.5); perspective and thresholding shrink a dot,
             blooming grows it.
+        centroid_window_px: How the centroid of a blob is weighted. 0: by the
+            grey level above the threshold, over the blob's pixels. ``k > 0``:
+            by the grey level itself, over the blob grown by ``k`` pixels
+            (a square ``2k+1`` dilation), which is linear in each edge pixel's
+            coverage; weighting above a high threshold is not, and it pulls
+            the centroid toward the pixel grid (on the 12 mm left camera at
+            7.5 in, where the node's lit struts lift Otsu's threshold to ~90
+            DN, a window of 2 px cut the pose spread 2.5x in y and z; 60
+            poses, seed 0, supersample 2). Other blobs within the window count
+            in it. choice: 0 until the shipped calibration is rendered again.
     """
 
     min_threshold: float = 40.0
@@ -135,6 +145,7 @@ class PipelineParams:
     match_margin: float = 2.0
     max_roll_deg: float = 25.0
     dot_size_range: tuple[float, float] = (0.5, 2.5)
+    centroid_window_px: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -413,15 +424,27 @@ def find_blobs(image: np.ndarray, params: PipelineParams = PipelineParams()) -> 
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     blobs = []
     w_img = grey.astype(np.float64) - thr  # weight by the signal above threshold
+    win = int(params.centroid_window_px)
+    kernel = np.ones((2 * win + 1, 2 * win + 1), np.uint8) if win > 0 else None
     for k in range(1, n):
         area = int(stats[k, cv2.CC_STAT_AREA])
         x0, y0, bw, bh = (int(stats[k, i]) for i in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP,
                                                      cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
         sub = labels[y0:y0 + bh, x0:x0 + bw] == k
         ys, xs = np.nonzero(sub)
-        wk = w_img[y0:y0 + bh, x0:x0 + bw][sub]
-        cx = x0 + float(np.sum(xs * wk) / wk.sum())
-        cy = y0 + float(np.sum(ys * wk) / wk.sum())
+        if win > 0:
+            # The blob grown by `win` px, weighted by the grey level itself.
+            gx0, gy0 = max(x0 - win, 0), max(y0 - win, 0)
+            gx1, gy1 = min(x0 + bw + win, grey.shape[1]), min(y0 + bh + win, grey.shape[0])
+            grown = cv2.dilate((labels[gy0:gy1, gx0:gx1] == k).astype(np.uint8), kernel).astype(bool)
+            gys, gxs = np.nonzero(grown)
+            wk = grey[gy0:gy1, gx0:gx1][grown].astype(np.float64)
+            cx = gx0 + float(np.sum(gxs * wk) / wk.sum())
+            cy = gy0 + float(np.sum(gys * wk) / wk.sum())
+        else:
+            wk = w_img[y0:y0 + bh, x0:x0 + bw][sub]
+            cx = x0 + float(np.sum(xs * wk) / wk.sum())
+            cy = y0 + float(np.sum(ys * wk) / wk.sum())
         sat = int(np.sum(grey[y0:y0 + bh, x0:x0 + bw][sub] >= params.saturation_level))
         if area >= 3:
             cov = np.cov(np.stack([xs, ys]).astype(float))
