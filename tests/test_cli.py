@@ -197,6 +197,8 @@ def test_argument_errors_exit_2(capsys):
     assert cli.main(["truss", "--lens", "9mm"]) == 2
     assert cli.main(["truss", "--render", "five"]) == 2
     assert cli.main(["nonsense"]) == 2
+    assert cli.main(["validate", "--workers", "0", "--out", "unused"]) == 2
+    assert "--workers must be >= 1" in capsys.readouterr().err
     capsys.readouterr()
     assert cli.main(["--help"]) == 0
     assert "truss" in capsys.readouterr().out
