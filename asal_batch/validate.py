@@ -493,6 +493,9 @@ def _image_rows(shooter: InstallShooter, cell: Cell, cell_index: int, image: int
             "reproj_px": float(res.reproj_err_px[0]) if res.ok else np.nan,
             "angles_ambiguous": bool(res.angles_ambiguous) if res.ok else False,
             "t_render_s": t1 - t0, "t_ccd_s": t2 - t1, "t_pipeline_s": t3 - t2,
+            # How the image was made (render.SUPERSAMPLE, render.FITTED_TAKE, the centroid weighting).
+            "supersample": shooter.supersample, "fitted_take": shooter.fitted_take,
+            "centroid_window_px": (pipeline or P.PipelineParams()).centroid_window_px,
         }
         for j, ax in enumerate(AXES):
             row[f"true_{ax}_m"] = p_c[j]
@@ -1165,15 +1168,19 @@ def _performance_md(images, wall_s: float, machine: dict, load_start: str, stage
     per = {k: float(images[k].mean()) for k in ("t_render_s", "t_ccd_s", "t_pipeline_s")}
     lines = ["# Performance: render + CCD + pipeline", "",
              (f"- images: {n} ({n // max(images['side'].nunique(), 1)} poses x cameras), "
-             f"{C.IMAGE_WIDTH_PX} x {C.IMAGE_HEIGHT_PX} px, shadows off, one process"),
+             f"{C.IMAGE_WIDTH_PX} x {C.IMAGE_HEIGHT_PX} px, shadows off"),
              (f"- wall time of the rendering loop: {wall_s:.1f} s -> **{n / wall_s:.2f} images/s** "
              f"({wall_s / max(n, 1) * 1000:.0f} ms per image, scene updates and bookkeeping included)"),
              (f"- mean per image: render (HDR radiance, second take only when clipped) "
              f"{per['t_render_s'] * 1000:.0f} ms, CCD model {per['t_ccd_s'] * 1000:.0f} ms, pipeline "
              f"{per['t_pipeline_s'] * 1000:.0f} ms"),
              (f"- pipeline time, 95th percentile: {images['t_pipeline_s'].quantile(0.95) * 1000:.0f} ms "
-             "(many blobs: other targets of the node in view)"), "",
-             "## Stages [s]", ""]
+             "(many blobs: other targets of the node in view)")]
+    if "supersample" in images:  # tables rendered before these settings were recorded lack them
+        lines.append(f"- renders: supersample {sorted(images['supersample'].unique().tolist())}, fitted take "
+                     f"{sorted(images['fitted_take'].astype(bool).unique().tolist())}, centroid window "
+                     f"{sorted(images['centroid_window_px'].unique().tolist())} px")
+    lines += ["", "## Stages [s]", ""]
     lines += [f"- {k}: {v:.1f}" for k, v in stages.items()]
     lines += ["", "## Machine", ""]
     lines += [f"- {k}: {v}" for k, v in machine.items()]

@@ -198,7 +198,12 @@ def test_tiny_rendered_grid_calibrates_and_reports(tmp_path, plan):
     assert set(images["split"]) == {"fit", "held_out"}
     assert N.NoiseModelParams.load_json(tmp_path / "noise_params.json") == res["params"]
     assert N.NoiseModelParams.load_json(tmp_path / "noise_params_target.json") == res["params_target"]
-    assert "images/s" in (tmp_path / "performance.md").read_text()
+    from asal_batch import render as R
+
+    perf = (tmp_path / "performance.md").read_text()
+    assert "images/s" in perf
+    assert f"renders: supersample [{R.SUPERSAMPLE}], fitted take [{R.FITTED_TAKE}]" in perf
+    assert set(images["supersample"]) == {R.SUPERSAMPLE}
     assert "Acceptance" in (tmp_path / "calibration.md").read_text()
     assert "Matched episodes" in (tmp_path / "report.md").read_text()
 
