@@ -17,6 +17,16 @@ from asal_batch import constants as C  # noqa: E402
 CAMERAS = ("cam_l", "cam_r")
 
 
+def picture_option():
+    """``mujoco.MjvOption`` of a camera picture: sites and collision proxies (geom group 3) hidden."""
+    import mujoco
+
+    opt = mujoco.MjvOption()
+    opt.geomgroup[3] = 0
+    opt.sitegroup[:] = 0
+    return opt
+
+
 #: Supersampling of the radiance renders (validation shooter, vision sensor,
 #: :func:`render_radiance`): each image pixel is the mean of an ``s x s``
 #: block of rendered pixels. A CCD pixel integrates the light over its area;
@@ -24,8 +34,9 @@ CAMERAS = ("cam_l", "cam_r")
 #: coverage only, and those steps move a dot's centroid with its sub-pixel
 #: position, a render error no camera has. Measured on the perfect-target
 #: cells of the 12 mm lens (60 poses, seed 2): 2 cut the pipeline's error
-#: spread by 25-55 % per axis at 5.75 and 7.5 in, at about twice the time per
-#: image. choice: 1 until the shipped calibration
+#: spread by 25-55 % per axis at 5.75 and 7.5 in; on the full grid the render
+#: took 350 ms per image against 88 ms at 1 (two workers on two cores against
+#: one process). choice: 1 until the shipped calibration
 #: (``studies/validation_images.csv.gz``, rendered at 1) is rendered again.
 SUPERSAMPLE = 1
 #: Bracketed renders take a third, *fitted* take (:func:`bracketed_radiance`).
@@ -119,10 +130,7 @@ def render_cameras(model, data, width: int = C.IMAGE_WIDTH_PX, height: int = C.I
 
     out = {}
     with mujoco.Renderer(model, height, width) as renderer:
-        opt = mujoco.MjvOption()
-        # Sites, collision proxies and the like (group 3) are not part of the picture.
-        opt.geomgroup[3] = 0
-        opt.sitegroup[:] = 0
+        opt = picture_option()
         for cam in cameras:
             with housing_lights(model, cam):
                 renderer.update_scene(data, camera=cam, scene_option=opt)
@@ -254,14 +262,10 @@ def render_radiance(model, data, headroom: float = 16.0, width: int = C.IMAGE_WI
     """
     if not headroom >= 1.0:
         raise ValueError(f"headroom must be >= 1, got {headroom!r}")
-    import mujoco
-
     out = {}
     ss = SUPERSAMPLE if supersample is None else int(supersample)
     with offscreen_renderer(model, width, height, ss) as renderer:
-        opt = mujoco.MjvOption()
-        opt.geomgroup[3] = 0
-        opt.sitegroup[:] = 0
+        opt = picture_option()
 
         def shoot(cam):
             with housing_lights(model, cam):

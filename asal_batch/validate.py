@@ -201,7 +201,7 @@ class InstallShooter:
                  shadows: bool = False, supersample: int | None = None, fitted_take: bool | None = None):
         import mujoco
 
-        from asal_batch.render import FITTED_TAKE, SUPERSAMPLE
+        from asal_batch.render import FITTED_TAKE, SUPERSAMPLE, picture_option
 
         self.plan = plan
         self.supersample = SUPERSAMPLE if supersample is None else int(supersample)
@@ -216,9 +216,7 @@ class InstallShooter:
         # The scene was built at intensity 1.0: the lights scale linearly from there.
         self._light0 = (m.light_diffuse.copy(), m.light_specular.copy(), m.light_ambient.copy())
         self._renderer = None
-        self._opt = mujoco.MjvOption()
-        self._opt.geomgroup[3] = 0  # collision proxies are not part of the picture
-        self._opt.sitegroup[:] = 0
+        self._opt = picture_option()
         self._wrist_mocap = int(m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "wrist")])
         self._wrist_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "wrist")
         truss = plan.truss

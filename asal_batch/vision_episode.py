@@ -61,6 +61,7 @@ from asal_batch.render import (  # noqa: E402
     displace_target,
     housing_lights,
     offscreen_renderer,
+    picture_option,
     scale_lights,
     target_geoms,
 )
@@ -226,14 +227,10 @@ def _set_fabrication(vs: VisionScene, row, dot_offsets: np.ndarray, mask_shift: 
 
 def _render(vs: VisionScene, width: int, height: int, headroom: float = 16.0) -> list[np.ndarray]:
     """Radiance of both world cameras (bracketed only where the 8-bit frame clips)."""
-    import mujoco
-
     if vs.renderer is None:
         vs.renderer = offscreen_renderer(vs.model, width, height)
     r = vs.renderer
-    opt = mujoco.MjvOption()
-    opt.geomgroup[3] = 0
-    opt.sitegroup[:] = 0
+    opt = picture_option()
     m = vs.model
 
     def shoot(cam, side):

@@ -278,10 +278,10 @@ def test_centroid_window_removes_pixel_locking():
     for _ in range(40):
         centre = 32 + rng.uniform(-0.5, 0.5, 2)
         img = _coverage_disc(*centre)
-        for win in errs:
+        for win, err in errs.items():
             pp = dataclasses.replace(P.PipelineParams(), otsu=False, min_threshold=100.0, centroid_window_px=win)
             (blob,) = [b for b in P.find_blobs(img, pp)[0] if b.accepted]
-            errs[win].append(blob.centroid - centre)
+            err.append(blob.centroid - centre)
     rms = {win: float(np.sqrt(np.mean(np.square(e)))) for win, e in errs.items()}
     assert rms[0] > 0.01, rms
     assert rms[2] < 0.005, rms
