@@ -36,13 +36,18 @@ def picture_option():
 #: cells of the 12 mm lens (60 poses, seed 2): 2 cut the pipeline's error
 #: spread by 25-55 % per axis at 5.75 and 7.5 in; on the full grid the render
 #: took 350 ms per image against 88 ms at 1 (two workers on two cores against
-#: one process). choice: 1 until the shipped calibration
-#: (``studies/validation_images.csv.gz``, rendered at 1) is rendered again.
+#: one process). choice: 1. With the fitted take and the centroid window
+#: (below, and ``PipelineParams.centroid_window_px``) the full grid with 120
+#: held-out poses rendered in 3701 s at 2 (seed 0, two workers, CI running
+#: beside it) against 2011 s at 1 (seed 1), and its calibration met fewer of
+#: the held-out spread checks (39/41/39 of 45 against 45/43/45, both at
+#: spread weight 30).
 SUPERSAMPLE = 1
-#: Bracketed renders take a third, *fitted* take (:func:`bracketed_radiance`).
-#: choice: False until the shipped calibration is rendered again (it was
-#: rendered with the two-take bracket, whose terraces it carries).
-FITTED_TAKE = False
+#: Bracketed renders take a third, *fitted* take (:func:`bracketed_radiance`):
+#: the two-take bracket quantised an over-white dot to 16/255 = 6 % terraces
+#: whose edges jump with the pose. choice: True (the shipped calibration,
+#: ``studies/validation_images.csv.gz``, is rendered with it).
+FITTED_TAKE = True
 
 
 def offscreen_renderer(model, width: int = C.IMAGE_WIDTH_PX, height: int = C.IMAGE_HEIGHT_PX,

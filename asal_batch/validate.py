@@ -64,7 +64,10 @@ SPREAD_TOLERANCE = 0.20  # |model sd / pipeline sd - 1|
 BIAS_TOLERANCE_IN = 0.02  # |model bias - pipeline bias| [in]
 DETECTION_TOLERANCE = 0.05  # |model P - pipeline rate|
 #: Fewest pipeline poses in a cell for its spread and bias to be judged.
-MIN_POSES = 5
+#: choice: 50, where a cell whose errors are normal and whose model is exact
+#: fails the 20 % spread criterion by sampling alone with probability 4.7 %
+#: (chi-square; 58 % from 5 poses, 22 % from 20, 0.2 % from 120).
+MIN_POSES = 50
 #: Replicates of the report's sampling check (:func:`exact_model_misses`).
 #: choice: 200 (about 20 s on the full grid; the mean misses to about +/-0.07).
 EXACT_MODEL_REPS = 200
@@ -130,13 +133,20 @@ class Cell:
 #: Grid presets: ranges, held-out ranges, fixed levels of the lighting block,
 #: fabrication levels of the fabrication block (variable light), lenses,
 #: images per cell, and (optionally) images per held-out cell. choice for the
-#: full grid: 72 and 120 poses -- a cell's spread is judged to 20 %, and the
-#: 90 % interval of a sample std from 120 poses is about +/-11 % (from 24 it
-#: is +/-25 %, wider than the criterion).
+#: full grid: 72 and 480 poses. The held-out cells are where the criteria are
+#: judged (spread to 20 %, detection to 0.05), and they must be decided by
+#: the model, not by sampling: at 120 poses a pipeline that *was* the
+#: calibrated model would still fail 2.5 of the 191 held-out checks on
+#: average (no failure in 5 % of draws; :func:`exact_model_misses`), the
+#: over-exposed cells' errors being heavy-tailed and a detection rate near
+#: 0.5 having a sampling std of 0.046. At 480 that expectation is 0.32 (no
+#: failure in 74 %), so a failed check points at the model. The price is
+#: render time: the 120-pose grid took 2011 s on two workers, the 360 more
+#: poses per held-out cell another 57 min (other jobs sharing the two cores).
 GRIDS = {
     "full": {"ranges": (12.0, 10.5, 9.0, 7.5, 5.75), "held_out": (10.5, 7.5),
              "fixed_levels": (0.25, 1.0, 2.0), "fab_levels": ((0.0, 0.0), (0.03, 0.0), (0.01, 0.03)),
-             "lenses": ("12mm", "6mm"), "images": 72, "held_out_images": 120},
+             "lenses": ("12mm", "6mm"), "images": 72, "held_out_images": 480},
     "quick": {"ranges": (12.0, 9.5, 7.0, 5.75), "held_out": (9.5,), "fixed_levels": (1.0,),
               "fab_levels": ((0.03, 0.0),), "lenses": ("12mm",), "images": 5},
     "tiny": {"ranges": (12.0, 9.0, 7.0), "held_out": (9.0,), "fixed_levels": (),
@@ -739,18 +749,20 @@ def summarise_cells(images, labels: Sequence[str]):
     return pd.DataFrame(rows)
 
 
-def acceptance_table(cells, label: str = "calibrated"):
+def acceptance_table(cells, label: str = "calibrated", min_poses: int = MIN_POSES):
     """The issue's acceptance criteria per cell, side and axis.
 
     Args:
         cells: :func:`summarise_cells` output.
         label: Model label judged.
+        min_poses: Fewest pipeline poses for a cell's spread and bias to be
+            judged (:data:`MIN_POSES`).
 
     Returns:
         DataFrame, one row per (cell, side) with, per axis, the spread ratio
         (model / pipeline), its 90 % interval from the pipeline's sample size,
         the bias difference, pass flags (None where fewer than
-        :data:`MIN_POSES` poses), and the detection difference, pass flag and
+        ``min_poses`` poses), and the detection difference, pass flag and
         the pipeline rate's 95 % Wilson interval (``pipe_det_lo/hi``).
     """
     import pandas as pd
@@ -767,7 +779,7 @@ def acceptance_table(cells, label: str = "calibrated"):
         row["det_pass"] = _det_pass(row["det_diff"])
         # 95 % Wilson interval of the pipeline's rate: how far sampling alone moves it.
         row["pipe_det_lo"], row["pipe_det_hi"] = wilson_interval(c["n_detected"], c["n_images"])
-        judged = c["n_detected"] >= MIN_POSES
+        judged = c["n_detected"] >= min_poses
         for ax in AXES:
             sd_p, sd_m = c[f"pipe_sd_{ax}_in"], c[f"{label}_sd_{ax}_in"]
             ratio = sd_m / sd_p if judged and sd_p > 0 else np.nan
@@ -796,7 +808,8 @@ def acceptance_summary(acc) -> dict[str, tuple[int, int]]:
     return out
 
 
-def exact_model_misses(images, params, reps: int = 200, seed: int = 0) -> dict[str, float]:
+def exact_model_misses(images, params, reps: int = 200, seed: int = 0,
+                       min_poses: int = MIN_POSES) -> dict[str, float]:
     """How many held-out checks a pipeline that *is* the model would fail, from sampling alone.
 
     A parametric bootstrap: ``reps`` times, each held-out image's detection is
@@ -810,6 +823,7 @@ def exact_model_misses(images, params, reps: int = 200, seed: int = 0) -> dict[s
         params: The model's parameters.
         reps: Bootstrap replicates.
         seed: Seed of the draws.
+        min_poses: As :func:`acceptance_table`.
 
     Returns:
         ``{criterion: mean number of failed checks}`` (the criteria of
@@ -832,7 +846,7 @@ def exact_model_misses(images, params, reps: int = 200, seed: int = 0) -> dict[s
     cells = []
     for idx in held.groupby(["cell", "side"], sort=False).indices.values():
         dk = idx[det[idx]]
-        cells.append((idx, dk, model_cell_spread(pred_sd[dk], mix_mean[dk]) if len(dk) >= MIN_POSES else None))
+        cells.append((idx, dk, model_cell_spread(pred_sd[dk], mix_mean[dk]) if len(dk) >= min_poses else None))
     rng = np.random.default_rng(seed)
     fails = {k: 0.0 for k in ("detection", *(f"{c} {ax}" for ax in AXES for c in ("spread", "bias")))}
     clean = 0

@@ -276,6 +276,33 @@ def heavy_tail():
     return table
 
 
+def test_predictive_sigma_is_the_std_of_the_model_draws():
+    """Moments.predictive_sigma is the std of the distribution the likelihood and the sampling check draw from.
+
+    Two IPPE branches 2 mm apart, kept with probability 0.3, and a 10 % outlier
+    rate with scale 5: an outlier scales the centroid noise, not the distance
+    between the branches. 400,000 draws (seed 3) give the std to about 0.2 %;
+    tolerance 1 %. Inflating the branch term by the outlier factor as well
+    (the old formula) overstates it by 46 % here.
+    """
+    n = 400_000
+    sigma = np.full((n, 3), 1e-4)
+    mean = np.zeros((n, 3))
+    alt = np.tile([2e-3, -1e-3, 5e-3], (n, 1))
+    q, pi, k = 0.3, 0.1, 5.0
+    mo = K.Moments(mean=jnp.asarray(mean), sigma=jnp.asarray(sigma), p_detect=jnp.ones(n), in_view=jnp.ones(n, bool),
+                   p_lit=jnp.ones(n), p_bleed=jnp.zeros(n), p_fit=jnp.ones(n), mean_alt=jnp.asarray(alt),
+                   p_alt=jnp.full(n, q), p_outlier=jnp.full(n, pi))
+    rng = np.random.default_rng(3)
+    branch = rng.random(n) < q
+    out = rng.random(n) < pi
+    draws = np.where(branch[:, None], alt, mean) + sigma * np.where(out, k, 1.0)[:, None] * rng.standard_normal((n, 3))
+    got = np.asarray(mo.predictive_sigma(k), float)[0]
+    np.testing.assert_allclose(got, draws.std(axis=0), rtol=0.01)
+    old = np.asarray(mo.mixture_sigma(), float)[0] * np.sqrt(1 - pi + pi * k**2)
+    assert np.all(old > 1.3 * draws.std(axis=0))
+
+
 def test_spread_loss_is_the_cell_spread_mismatch(heavy_tail):
     """spread_loss equals the mean squared log ratio of model to pipeline sd, cell by cell, computed directly."""
     table = heavy_tail
@@ -344,7 +371,8 @@ def test_exact_model_misses_shrink_with_the_sample():
         # Tilted 20 deg (sigma): the two IPPE branches far apart, no branch flips.
         table = K.synthetic_table(params, [12.0, 9.0], [0.3, 0.6], [0.0], n, seed=seed, tilt_sigma_deg=20.0)
         table["split"] = "held_out"
-        return V.exact_model_misses(table, params, reps=100, seed=seed)
+        # min_poses 5: the 10-pose cells are judged too (the report's MIN_POSES would skip them).
+        return V.exact_model_misses(table, params, reps=100, seed=seed, min_poses=5)
 
     small, large = misses(10, 3), misses(200, 4)
     n_checks = 4  # cells x 1 side
@@ -358,7 +386,7 @@ def test_shipped_calibration_is_reproduced_from_the_shipped_images(tmp_path):
     Every fitted parameter within 1 % (relative, or 1e-4 absolute near 0;
     seen: identical), and the held-out acceptance the README states, with one
     check of slack per criterion (seen: detection 55/56, spread 45/44/44,
-    bias 45/45/45).
+    bias 45/45/45, on 480 poses per held-out cell).
     """
     from pathlib import Path
 

@@ -299,11 +299,21 @@ class Moments(NamedTuple):
     def predictive_sigma(self, outlier_scale):
         """Per-axis std of the predicted error (n, 3) [m]: both branches and the outliers.
 
+        The outliers scale the centroid noise, not the distance between the two
+        IPPE branches, so only ``sigma`` is inflated by them: the variance is
+        ``sigma^2 (1 - pi + pi k^2) + q (1 - q) (mean_alt - mean)^2``, that of
+        the distribution the likelihood (:func:`nll`) and
+        ``validate.exact_model_misses`` draw from. (Inflating the branch term
+        too overstated the spread of ambiguous, sometimes over-exposed images
+        by up to a factor ``k``.)
+
         Args:
             outlier_scale: ``NoiseModelParams.outlier_scale`` (an outlier's noise multiplier).
         """
         pi = self.p_outlier[:, None]
-        return self.mixture_sigma() * jnp.sqrt(1.0 - pi + pi * outlier_scale**2)
+        q = self.p_alt[:, None]
+        return jnp.sqrt(self.sigma**2 * (1.0 - pi + pi * outlier_scale**2)
+                        + q * (1.0 - q) * (self.mean_alt - self.mean) ** 2)
 
 
 @dataclasses.dataclass
@@ -582,23 +592,25 @@ SPREAD_GROUP_COLUMNS = ("cell", "side")
 SPREAD_MIN_IMAGES = 20
 #: Weight of the spread term in the second stage of a dot-level calibration
 #: (objective: mean NLL per image + weight * :func:`spread_loss`). choice:
-#: 30, by leave-one-fit-range-out cross-validation on the rendered grid
-#: (:func:`cross_validate_spread_weight` on the fit part of the rendered
-#: grid, 6048 images at 12, 9 and 5.75 in): the left-out range's mean squared
-#: log spread ratio was 0.0232 with the likelihood alone, 0.0141 at 3, 0.0112
-#: at 10, 0.0102 at 30, 0.0103 at 100 and 0.0123 at 1000 (group-axes within
-#: 20 %: 170, 174, 176, 178, 178, 176 of 195). Why a second stage at all: the
-#: renders' centroid errors are not sensor noise but deterministic,
-#: pose-dependent rendering errors (on perfect targets at 7.5 and 10.5 in,
-#: re-exposing each render 4 times gives the CCD's shot and read noise 0.4 to
-#: 12 % of the estimate's variance, and an exposure without any sensor noise
-#: leaves its pose-to-pose spread within 5 %), so their distribution is not
+#: 1000, by leave-one-fit-range-out cross-validation on the shipped rendered
+#: grid (:func:`cross_validate_spread_weight` on its fit part, 6048 images at
+#: 12, 9 and 5.75 in, rendered with the fitted take and the 2 px centroid
+#: window): the left-out range's mean squared log spread ratio was 0.0159
+#: with the likelihood alone, 0.0047 at 10, 0.0037 at 30, 0.0036 at 100,
+#: 0.0038 at 300 and 0.0030 at 1000 (group-axes within 20 %: 177, 187, 191,
+#: 191, 189, 191 of 195). (On the earlier two-take renders 30 was best.) Why
+#: a second stage at all: the renders' centroid errors are not sensor noise
+#: but deterministic, pose-dependent rendering errors (on perfect targets at
+#: 7.5 and 10.5 in, re-exposing each render 4 times gave the CCD's shot and
+#: read noise 0.4 to 12 % of the estimate's variance on the two-take renders,
+#: and 31 % with the fitted take, the window and supersample 2, 12 mm lens at
+#: 7.5 in), so their distribution is not
 #: the Gaussian core plus 5x tail the likelihood assumes, and the
 #: maximum-likelihood noise terms missed the per-cell spreads by up to 49 %
 #: on the perfect targets. The stage matches the sample spreads a cell
 #: shows: where a rare tail is mostly absent from a cell's sample (a 5 %
 #: tail in 30 poses), it trades that tail for the typical spread.
-SPREAD_WEIGHT = 30.0
+SPREAD_WEIGHT = 1000.0
 #: Parameters the spread stage refines: the centroid noise and the outlier
 #: rates, everything that sets the spread and nothing that sets the mean or
 #: the detection.

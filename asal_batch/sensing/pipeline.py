@@ -126,7 +126,8 @@ class PipelineParams:
             7.5 in, where the node's lit struts lift Otsu's threshold to ~90
             DN, a window of 2 px cut the pose spread 2.5x in y and z; 60
             poses, seed 0, supersample 2). Other blobs within the window count
-            in it. choice: 0 until the shipped calibration is rendered again.
+            in it. choice: 2 (the shipped calibration is rendered with it; 0
+            is the threshold-weighted centroid of earlier versions).
     """
 
     min_threshold: float = 40.0
@@ -145,7 +146,7 @@ class PipelineParams:
     match_margin: float = 2.0
     max_roll_deg: float = 25.0
     dot_size_range: tuple[float, float] = (0.5, 2.5)
-    centroid_window_px: int = 0
+    centroid_window_px: int = 2
 
 
 @dataclasses.dataclass(frozen=True)
