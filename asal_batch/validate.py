@@ -1435,6 +1435,9 @@ def run_validate(args) -> int:
     for k, (p, n) in res["acceptance"].items():
         ns, de = res["acceptance_target"][k], res["acceptance_default"][k]
         ex = res["exact_model_misses"].get(k, float("nan"))
+        if n == 0:
+            print(f"  held-out {k:9s}: not judged (no held-out cell has {MIN_POSES} poses of the own target)")
+            continue
         print(f"  held-out {k:9s}: {p}/{n} cells pass (target-level model {ns[0]}/{ns[1]}, "
               f"default params {de[0]}/{de[1]}; an exact model would miss {ex:.2f} from sampling)")
     print("  calibrated parameters: " + json.dumps({k: round(v, 6) for k, v in res["params"].to_dict().items()}))
