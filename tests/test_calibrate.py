@@ -402,3 +402,26 @@ def test_shipped_calibration_is_reproduced_from_the_shipped_images(tmp_path):
     assert acc["detection"][0] >= 54 and acc["detection"][1] == 56, acc
     for ax in "xyz":
         assert acc[f"spread {ax}"][0] >= 43 and acc[f"bias {ax}"][0] >= 44, acc
+
+
+def test_spread_and_bias_are_judged_from_min_poses():
+    """A cell with fewer than MIN_POSES detected poses gets no spread or bias verdict; one with MIN_POSES does."""
+    import pandas as pd
+
+    from asal_batch import validate as V
+
+    rows = []
+    for n_det in (V.MIN_POSES - 1, V.MIN_POSES):
+        row = {"cell": f"c{n_det}", "side": "l", "split": "held_out", "lens": "12mm", "range_in": 10.5,
+               "light": "variable", "dot_sigma_in": 0.0, "mask_sigma_in": 0.0, "n_images": 480,
+               "n_detected": n_det, "pipe_det_rate": n_det / 480, "calibrated_p_det": n_det / 480}
+        for ax in "xyz":
+            row.update({f"pipe_sd_{ax}_in": 1e-3, f"calibrated_sd_{ax}_in": 1.5e-3,
+                        f"pipe_bias_{ax}_in": 0.0, f"calibrated_bias_{ax}_in": 0.0})
+        rows.append(row)
+    acc = V.acceptance_table(pd.DataFrame(rows))
+    few, enough = acc.iloc[0], acc.iloc[1]
+    assert few["spread_pass_x"] is None and few["bias_pass_x"] is None and bool(few["det_pass"])
+    assert enough["spread_pass_x"] is False and enough["bias_pass_x"] is True  # ratio 1.5: a spread miss
+    assert V.acceptance_summary(acc)["spread x"] == (0, 1)
+    assert V.acceptance_table(pd.DataFrame(rows), min_poses=5)["spread_pass_x"].tolist() == [False, False]
