@@ -683,8 +683,24 @@ def _bias_pass(diff_in: float) -> bool:
     return bool(abs(diff_in) <= BIAS_TOLERANCE_IN)
 
 
-def _spread_ci(sd: float, n: int, level: float = 0.9) -> tuple[float, float]:
-    """Confidence interval of a normal std from a sample std of n values."""
+def _spread_ci(sd: float, n: int, level: float = 0.9, kurtosis: float | None = None) -> tuple[float, float]:
+    """Confidence interval of a std from a sample std of n values.
+
+    The normal (chi-square) interval, widened for heavy tails: with a sample
+    excess kurtosis ``k`` > 0 the large-sample variance of ``log s`` is
+    ``(2 / (n - 1) + k / n) / 4``, and the interval is the wider of the two.
+    (The over-exposed cells' errors have ``k`` of 5-25, where the normal
+    interval is about half as wide as a bootstrap one.)
+
+    Args:
+        sd: Sample std.
+        n: Sample size.
+        level: Confidence level.
+        kurtosis: Sample excess kurtosis; None or <= 0: the normal interval.
+
+    Returns:
+        ``(lo, hi)``; NaN for ``n < 2``.
+    """
     from scipy import stats
 
     if n < 2 or not np.isfinite(sd):
@@ -692,6 +708,9 @@ def _spread_ci(sd: float, n: int, level: float = 0.9) -> tuple[float, float]:
     a = (1.0 - level) / 2.0
     lo = sd * math.sqrt((n - 1) / stats.chi2.ppf(1.0 - a, n - 1))
     hi = sd * math.sqrt((n - 1) / stats.chi2.ppf(a, n - 1))
+    if kurtosis is not None and np.isfinite(kurtosis) and kurtosis > 0.0:
+        half = stats.norm.ppf(1.0 - a) * 0.5 * math.sqrt(2.0 / (n - 1) + float(kurtosis) / n)
+        lo, hi = min(lo, sd * math.exp(-half)), max(hi, sd * math.exp(half))
     return lo, hi
 
 
@@ -734,6 +753,7 @@ def summarise_cells(images, labels: Sequence[str]):
             e = gd[f"err_{ax}_in"].to_numpy(float)
             row[f"pipe_bias_{ax}_in"] = float(e.mean()) if len(e) else np.nan
             row[f"pipe_sd_{ax}_in"] = float(e.std(ddof=1)) if len(e) > 1 else np.nan
+            row[f"pipe_kurt_{ax}"] = float(pd.Series(e).kurt()) if len(e) > 3 else np.nan
         for nm in ("roll", "pitch", "yaw"):
             a = np.angle(np.exp(1j * (gd[f"est_{nm}_rad"] - gd[f"true_{nm}_rad"]).to_numpy(float)))
             row[f"pipe_angle_sd_{nm}_deg"] = float(np.degrees(a.std(ddof=1))) if len(a) > 1 else np.nan
@@ -760,8 +780,9 @@ def acceptance_table(cells, label: str = "calibrated", min_poses: int = MIN_POSE
 
     Returns:
         DataFrame, one row per (cell, side) with, per axis, the spread ratio
-        (model / pipeline), its 90 % interval from the pipeline's sample size,
-        the bias difference, pass flags (None where fewer than
+        (model / pipeline), its 90 % interval from the pipeline's sample size
+        and excess kurtosis (``pipe_kurt_<ax>``; :func:`_spread_ci`), the bias
+        difference, pass flags (None where fewer than
         ``min_poses`` poses), and the detection difference, pass flag and
         the pipeline rate's 95 % Wilson interval (``pipe_det_lo/hi``).
     """
@@ -783,8 +804,10 @@ def acceptance_table(cells, label: str = "calibrated", min_poses: int = MIN_POSE
         for ax in AXES:
             sd_p, sd_m = c[f"pipe_sd_{ax}_in"], c[f"{label}_sd_{ax}_in"]
             ratio = sd_m / sd_p if judged and sd_p > 0 else np.nan
-            lo, hi = _spread_ci(sd_p, int(c["n_detected"])) if judged else (np.nan, np.nan)
+            kurt = c.get(f"pipe_kurt_{ax}")  # None: a cell table from before the column
+            lo, hi = _spread_ci(sd_p, int(c["n_detected"]), kurtosis=kurt) if judged else (np.nan, np.nan)
             row[f"pipe_sd_{ax}_in"] = sd_p
+            row[f"pipe_kurt_{ax}"] = kurt if kurt is not None else np.nan
             row[f"model_sd_{ax}_in"] = sd_m
             row[f"spread_ratio_{ax}"] = ratio
             # Interval of model / true pipeline spread, from the pipeline's sample.
@@ -1051,7 +1074,8 @@ def _misses_md(acc) -> str:
         for ax in AXES:
             if _failed(r[f"spread_pass_{ax}"]):
                 lines.append(f"- {name}: spread {ax}, ratio {r[f'spread_ratio_{ax}']:.3f} (90 % interval from "
-                             f"the pipeline's {int(r['n_detected'])} poses: {r[f'spread_ratio_{ax}_lo']:.3f}-"
+                             f"the pipeline's {int(r['n_detected'])} poses, widened for their excess kurtosis "
+                             f"{r.get(f'pipe_kurt_{ax}', float('nan')):.1f}: {r[f'spread_ratio_{ax}_lo']:.3f}-"
                              f"{r[f'spread_ratio_{ax}_hi']:.3f})")
             if _failed(r[f"bias_pass_{ax}"]):
                 lines.append(f"- {name}: bias {ax}, {r[f'bias_diff_{ax}_in']:+.4f} in")

@@ -425,3 +425,31 @@ def test_spread_and_bias_are_judged_from_min_poses():
     assert enough["spread_pass_x"] is False and enough["bias_pass_x"] is True  # ratio 1.5: a spread miss
     assert V.acceptance_summary(acc)["spread x"] == (0, 1)
     assert V.acceptance_table(pd.DataFrame(rows), min_poses=5)["spread_pass_x"].tolist() == [False, False]
+
+
+def test_spread_interval_covers_heavy_tailed_spreads():
+    """The spread interval, widened by the sample kurtosis, covers a heavy-tailed std about 90 % of the time.
+
+    Student t with 6 degrees of freedom (excess kurtosis 3), 200 values, 1000
+    samples (seed 7). Seen: 0.88 of the widened 90 % intervals contain the
+    true std against 0.75 of the normal (chi-square) ones; asserted: >= 0.85
+    and <= 0.80.
+    """
+    import pandas as pd
+
+    from asal_batch.validate import _spread_ci
+
+    rng = np.random.default_rng(7)
+    dof, n, reps = 6, 200, 1000
+    true = np.sqrt(dof / (dof - 2))
+    wide = normal = 0
+    for _ in range(reps):
+        x = rng.standard_t(dof, n)
+        sd = x.std(ddof=1)
+        lo, hi = _spread_ci(sd, n, kurtosis=float(pd.Series(x).kurt()))
+        wide += lo <= true <= hi
+        lo, hi = _spread_ci(sd, n)
+        normal += lo <= true <= hi
+    assert wide / reps >= 0.85 and normal / reps <= 0.80, (wide / reps, normal / reps)
+    # Light tails: the normal interval itself.
+    assert _spread_ci(1.0, 100, kurtosis=-0.5) == _spread_ci(1.0, 100)
