@@ -283,7 +283,7 @@ def test_predictive_sigma_is_the_std_of_the_model_draws():
     rate with scale 5: an outlier scales the centroid noise, not the distance
     between the branches. 400,000 draws (seed 3) give the std to about 0.2 %;
     tolerance 1 %. Inflating the branch term by the outlier factor as well
-    (the old formula) overstates it by 46 % here.
+    (the old formula) overstates it by 75-84 % per axis here.
     """
     n = 400_000
     sigma = np.full((n, 3), 1e-4)
@@ -300,7 +300,7 @@ def test_predictive_sigma_is_the_std_of_the_model_draws():
     got = np.asarray(mo.predictive_sigma(k), float)[0]
     np.testing.assert_allclose(got, draws.std(axis=0), rtol=0.01)
     old = np.asarray(mo.mixture_sigma(), float)[0] * np.sqrt(1 - pi + pi * k**2)
-    assert np.all(old > 1.3 * draws.std(axis=0))
+    assert np.all(old > 1.7 * draws.std(axis=0))
 
 
 def test_spread_loss_is_the_cell_spread_mismatch(heavy_tail):
