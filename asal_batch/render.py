@@ -327,8 +327,8 @@ def bracketed_radiance(shoot, model, headroom: float = 16.0, supersample: int = 
     3. Then, if that take did not clip, a *fitted* take dimmed by
        ``p * FITTED_TAKE_MARGIN``: its 8-bit levels are ``p / 255`` apart.
 
-    Without the fitted take (``fitted`` False, the two-take bracket the
-    shipped calibration was rendered with) the pixels at 255 of the first
+    Without the fitted take (``fitted`` False, the two-take bracket of the
+    calibrations before the fitted take) the pixels at 255 of the first
     take take the ``headroom`` take's value and the rest the first take's.
 
     Why the fitted take: the ``headroom`` take alone quantises a saturated

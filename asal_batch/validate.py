@@ -344,9 +344,8 @@ class InstallShooter:
     def radiance(self, side: str, headroom: float = 16.0, fitted: bool | None = None) -> np.ndarray:
         """Linear radiance (H, W, 3) of a camera, values above 8-bit white kept.
 
-        As :func:`asal_batch.render.render_radiance` (bracketed second take with
-        every light dimmed by ``headroom``), but with a persistent renderer and
-        the second take only when some pixel clipped.
+        As :func:`asal_batch.render.render_radiance` (:func:`asal_batch.render.bracketed_radiance`:
+        dimmed takes only when some pixel clipped), with a persistent renderer.
         """
         from asal_batch.render import bracketed_radiance
 
@@ -451,6 +450,7 @@ def _image_rows(shooter: InstallShooter, cell: Cell, cell_index: int, image: int
     from asal_batch.sensing import ccd
     from asal_batch.sensing.noise import target_angles
 
+    pipeline = pipeline or P.PipelineParams()
     # Every draw of an image depends on (seed, cell, image) only: any image can be
     # re-rendered alone, whatever order or process rendered the others.
     rng = np.random.default_rng([int(seed), int(cell_index), int(image)])
@@ -486,7 +486,7 @@ def _image_rows(shooter: InstallShooter, cell: Cell, cell_index: int, image: int
         t1 = time.perf_counter()
         img = ccd.expose(rad, rng=ccd_rng)
         t2 = time.perf_counter()
-        res = P.estimate_pose(img, cell.lens, expected=expected, params=pipeline or P.PipelineParams())
+        res = P.estimate_pose(img, cell.lens, expected=expected, params=pipeline)
         t3 = time.perf_counter()
         ei = res.patterns[res.chosen].expected_index if res.ok and res.chosen >= 0 else -1
         own = bool(res.ok and ei >= 0 and expected[ei].name == "own")
@@ -503,7 +503,7 @@ def _image_rows(shooter: InstallShooter, cell: Cell, cell_index: int, image: int
             "t_render_s": t1 - t0, "t_ccd_s": t2 - t1, "t_pipeline_s": t3 - t2,
             # How the image was made (render.SUPERSAMPLE, render.FITTED_TAKE, the centroid weighting).
             "supersample": shooter.supersample, "fitted_take": shooter.fitted_take,
-            "centroid_window_px": (pipeline or P.PipelineParams()).centroid_window_px,
+            "centroid_window_px": pipeline.centroid_window_px,
         }
         for j, ax in enumerate(AXES):
             row[f"true_{ax}_m"] = p_c[j]
@@ -533,17 +533,28 @@ def _count(cell: Cell, images_per_cell: int, held_out_images: int | None) -> int
 _WORKER_SHOOTERS: dict = {}
 
 
-def _render_cell(task) -> list[dict]:
-    """Worker: every image of one cell (its global index keeps the draws of a one-process run)."""
+def _cell_rows(shooters: dict, task, step=None) -> list[dict]:
+    """Every image of one cell, on the shooter of its lens in ``shooters`` (made there if missing).
+
+    ``task`` is ``(cell, cell_index, n_images, seed, plan, install, supersample,
+    fitted_take, pipeline)``; the cell's global index keeps the draws of a
+    one-process run. ``step()`` is called after each image (a progress bar).
+    """
     cell, ci, n, seed, plan, install, supersample, fitted_take, pipeline = task
     key = (cell.lens, install, supersample, fitted_take)
-    if key not in _WORKER_SHOOTERS:
-        _WORKER_SHOOTERS[key] = InstallShooter(plan, install, cell.lens, supersample=supersample,
-                                               fitted_take=fitted_take)
+    if key not in shooters:
+        shooters[key] = InstallShooter(plan, install, cell.lens, supersample=supersample, fitted_take=fitted_take)
     rows = []
     for k in range(n):
-        rows.extend(_image_rows(_WORKER_SHOOTERS[key], cell, ci, k, seed, pipeline))
+        rows.extend(_image_rows(shooters[key], cell, ci, k, seed, pipeline))
+        if step is not None:
+            step()
     return rows
+
+
+def _render_cell(task) -> list[dict]:
+    """Worker of :func:`render_images`: :func:`_cell_rows` on this process's shooters."""
+    return _cell_rows(_WORKER_SHOOTERS, task)
 
 
 def render_images(cells: Sequence[Cell], images_per_cell: int, seed: int = 0, progress: bool = True,
@@ -591,18 +602,15 @@ def render_images(cells: Sequence[Cell], images_per_cell: int, seed: int = 0, pr
     fitted_take = R.FITTED_TAKE if fitted_take is None else bool(fitted_take)
     rows: list[dict] = []
     t0 = time.perf_counter()
-    total = sum(_count(c, images_per_cell, held_out_images) for c in cells)
+    tasks = [(cell, ci, _count(cell, images_per_cell, held_out_images), seed, plan, install, supersample,
+              fitted_take, pipeline) for ci, cell in enumerate(cells)]
+    total = sum(t[2] for t in tasks)
     with tqdm(total=total, desc="render+ccd+pipeline", unit="pose", file=sys.stderr, disable=not progress) as bar:
         if int(workers) == 1:
-            shooters: dict[str, InstallShooter] = {}
+            shooters: dict = {}
             try:
-                for ci, cell in enumerate(cells):
-                    if cell.lens not in shooters:
-                        shooters[cell.lens] = InstallShooter(plan, install, cell.lens, supersample=supersample,
-                                                             fitted_take=fitted_take)
-                    for k in range(_count(cell, images_per_cell, held_out_images)):
-                        rows.extend(_image_rows(shooters[cell.lens], cell, ci, k, seed, pipeline))
-                        bar.update(1)
+                for task in tasks:
+                    rows.extend(_cell_rows(shooters, task, step=lambda: bar.update(1)))
             finally:
                 for sh in shooters.values():
                     sh.close()
@@ -610,8 +618,6 @@ def render_images(cells: Sequence[Cell], images_per_cell: int, seed: int = 0, pr
             import concurrent.futures as cf
             import multiprocessing as mp
 
-            tasks = [(cell, ci, _count(cell, images_per_cell, held_out_images), seed, plan, install, supersample,
-                      fitted_take, pipeline) for ci, cell in enumerate(cells)]
             # spawn: a GL context does not survive a fork.
             done: dict[int, list[dict]] = {}
             with cf.ProcessPoolExecutor(int(workers), mp_context=mp.get_context("spawn")) as pool:
@@ -1074,7 +1080,7 @@ def _misses_md(acc) -> str:
         for ax in AXES:
             if _failed(r[f"spread_pass_{ax}"]):
                 lines.append(f"- {name}: spread {ax}, ratio {r[f'spread_ratio_{ax}']:.3f} (90 % interval from "
-                             f"the pipeline's {int(r['n_detected'])} poses, widened for their excess kurtosis "
+                             f"the pipeline's {int(r['n_detected'])} poses and their excess kurtosis "
                              f"{r.get(f'pipe_kurt_{ax}', float('nan')):.1f}: {r[f'spread_ratio_{ax}_lo']:.3f}-"
                              f"{r[f'spread_ratio_{ax}_hi']:.3f})")
             if _failed(r[f"bias_pass_{ax}"]):
@@ -1207,7 +1213,7 @@ def _performance_md(images, wall_s: float, machine: dict, load_start: str, stage
              f"{C.IMAGE_WIDTH_PX} x {C.IMAGE_HEIGHT_PX} px, shadows off"),
              (f"- wall time of the rendering loop: {wall_s:.1f} s -> **{n / wall_s:.2f} images/s** "
              f"({wall_s / max(n, 1) * 1000:.0f} ms per image, scene updates and bookkeeping included)"),
-             (f"- mean per image: render (HDR radiance, second take only when clipped) "
+             (f"- mean per image: render (HDR radiance, dimmed takes only when clipped) "
              f"{per['t_render_s'] * 1000:.0f} ms, CCD model {per['t_ccd_s'] * 1000:.0f} ms, pipeline "
              f"{per['t_pipeline_s'] * 1000:.0f} ms"),
              (f"- pipeline time, 95th percentile: {images['t_pipeline_s'].quantile(0.95) * 1000:.0f} ms "

@@ -225,8 +225,8 @@ def _disc(level: float, radius: float = 10.0, size: int = 121) -> np.ndarray:
 def test_bracketed_radiance_is_linear_over_white(shoot):
     """With the fitted take, over-white radiance is the light's, not terraces of the dimmed take.
 
-    (render.bracketed_radiance, ``fitted=True``; the default two-take bracket,
-    kept for the shipped calibration, leaves the terraces.)
+    (render.bracketed_radiance, ``fitted=True``, the default; the two-take
+    bracket of ``fitted=False`` leaves the terraces.)
 
     Shading is linear in the lights: the 12 mm right camera at 7.5 in with
     intensity 1.0 (dots up to ~2.6x white) must equal, where it is over

@@ -603,8 +603,8 @@ SPREAD_MIN_IMAGES = 20
 #: but deterministic, pose-dependent rendering errors (on perfect targets at
 #: 7.5 and 10.5 in, re-exposing each render 4 times gave the CCD's shot and
 #: read noise 0.4 to 12 % of the estimate's variance on the two-take renders,
-#: and 31 % with the fitted take, the window and supersample 2, 12 mm lens at
-#: 7.5 in), so their distribution is not
+#: and 6-31 % per axis and side with the fitted take, the window and
+#: supersample 2, 12 mm lens at 7.5 in), so their distribution is not
 #: the Gaussian core plus 5x tail the likelihood assumes, and the
 #: maximum-likelihood noise terms missed the per-cell spreads by up to 49 %
 #: on the perfect targets. The stage matches the sample spreads a cell

@@ -424,7 +424,6 @@ def find_blobs(image: np.ndarray, params: PipelineParams = PipelineParams()) -> 
     mask = (grey > thr).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     blobs = []
-    w_img = grey.astype(np.float64) - thr  # weight by the signal above threshold
     win = int(params.centroid_window_px)
     kernel = np.ones((2 * win + 1, 2 * win + 1), np.uint8) if win > 0 else None
     for k in range(1, n):
@@ -435,17 +434,17 @@ def find_blobs(image: np.ndarray, params: PipelineParams = PipelineParams()) -> 
         ys, xs = np.nonzero(sub)
         if win > 0:
             # The blob grown by `win` px, weighted by the grey level itself.
-            gx0, gy0 = max(x0 - win, 0), max(y0 - win, 0)
-            gx1, gy1 = min(x0 + bw + win, grey.shape[1]), min(y0 + bh + win, grey.shape[0])
-            grown = cv2.dilate((labels[gy0:gy1, gx0:gx1] == k).astype(np.uint8), kernel).astype(bool)
-            gys, gxs = np.nonzero(grown)
-            wk = grey[gy0:gy1, gx0:gx1][grown].astype(np.float64)
-            cx = gx0 + float(np.sum(gxs * wk) / wk.sum())
-            cy = gy0 + float(np.sum(gys * wk) / wk.sum())
+            wx0, wy0 = max(x0 - win, 0), max(y0 - win, 0)
+            wx1, wy1 = min(x0 + bw + win, grey.shape[1]), min(y0 + bh + win, grey.shape[0])
+            region = cv2.dilate((labels[wy0:wy1, wx0:wx1] == k).astype(np.uint8), kernel).astype(bool)
+            wk = grey[wy0:wy1, wx0:wx1][region].astype(np.float64)
         else:
-            wk = w_img[y0:y0 + bh, x0:x0 + bw][sub]
-            cx = x0 + float(np.sum(xs * wk) / wk.sum())
-            cy = y0 + float(np.sum(ys * wk) / wk.sum())
+            # The blob itself, weighted by the signal above threshold.
+            wx0, wy0, region = x0, y0, sub
+            wk = grey[y0:y0 + bh, x0:x0 + bw][sub].astype(np.float64) - thr
+        rys, rxs = np.nonzero(region)
+        cx = wx0 + float(np.sum(rxs * wk) / wk.sum())
+        cy = wy0 + float(np.sum(rys * wk) / wk.sum())
         sat = int(np.sum(grey[y0:y0 + bh, x0:x0 + bw][sub] >= params.saturation_level))
         if area >= 3:
             cov = np.cov(np.stack([xs, ys]).astype(float))
