@@ -80,6 +80,14 @@ POSE_ROT_SIGMA_DEG = 0.5
 #: Baseline fabrication of the lighting block: EpisodeConfig's default dot
 #: sigma, rolled-back mask (paper §7 fix: no shift).
 BASELINE_FAB = (0.01, 0.0)
+#: |Standardised error| beyond which a detected image counts as an outlier in
+#: :func:`outlier_onset_table`. choice: 4: a regular model image passes it on
+#: one of its three axes with probability 2e-4, one drawn as a 5x outlier
+#: with probability 0.8, so the table's rate reads as the outlier fraction.
+OUTLIER_Z = 4.0
+#: Bin edges of the brightest dot's model exposure in that table: fine
+#: around 1, where a clipped dot's plateau starts to bloom.
+OUTLIER_EXPOSURE_BINS = (0.0, 0.85, 0.9, 0.95, 0.975, 1.0, 1.025, 1.05, 1.1, 1.2, 1.5, math.inf)
 AXES = ("x", "y", "z")
 AXIS_LABELS = {"x": "camera x (lateral)", "y": "camera y (vertical)", "z": "camera z (range)"}
 
@@ -909,10 +917,112 @@ def exact_model_misses(images, params, reps: int = 200, seed: int = 0,
     return out
 
 
+def outlier_onset_table(images, params, z_limit: float = OUTLIER_Z,
+                        bins: Sequence[float] = OUTLIER_EXPOSURE_BINS):
+    """How often the pipeline's errors are outliers, against the model, by exposure and camera side.
+
+    The blooming outliers of the model (``dot_saturated_outlier_prob``, from
+    ``dot_outlier_exposure`` on) are fitted to few fit images near their
+    onset; this table shows, over all detected images, where the renders'
+    outliers actually start. An image is an outlier when its error, less
+    the model's mean over both IPPE branches and divided by the model's std
+    without outliers (``Moments.mixture_sigma``), passes ``z_limit`` on any
+    axis. The model's rate is the probability of the same event under its
+    own mixture, the three axes taken as independent.
+
+    Args:
+        images: Rendered-image rows (``calibrate.REQUIRED_COLUMNS`` and
+            ``side``), any split.
+        params: The model to compare (the calibrated one).
+        z_limit: The outlier threshold on the standardised error.
+        bins: Bin edges of the brightest dot's model exposure
+            (``noise.exposure_terms(...).peak``, linear).
+
+    Returns:
+        DataFrame, one row per side and non-empty bin: ``side``,
+        ``exposure_lo``/``exposure_hi``, ``n`` (detected images),
+        ``pipe_rate`` with its 95 % Wilson interval ``pipe_lo``/``pipe_hi``,
+        ``model_rate``, and ``model_p_outlier`` (the mean mixture weight).
+
+    Raises:
+        ValueError: For a non-positive ``z_limit`` or fewer than two bin edges.
+    """
+    import jax
+    import pandas as pd
+    from scipy import stats
+
+    from asal_batch.sensing import calibrate as K
+    from asal_batch.sensing import noise as N
+    from asal_batch.study.summary import wilson_interval
+
+    if not (math.isfinite(z_limit) and z_limit > 0.0):
+        raise ValueError(f"z_limit must be a positive number, got {z_limit!r}")
+    edges = np.asarray(bins, float)
+    if edges.ndim != 1 or len(edges) < 2 or np.any(np.diff(edges) <= 0):
+        raise ValueError(f"bins must be at least two increasing edges, got {bins!r}")
+    columns = ["side", "exposure_lo", "exposure_hi", "n", "pipe_rate", "pipe_lo", "pipe_hi", "model_rate",
+               "model_p_outlier"]
+    det = images[images["detected"].astype(bool)].reset_index(drop=True)
+    if det.empty:
+        return pd.DataFrame(columns=columns)
+    batch = K.batch_from_table(det)
+    mo = K.image_moments(params, batch)
+    peak = jax.vmap(lambda p, u, v, i: N.exposure_terms(params, p, u, v, i).peak)(
+        batch.p, batch.u, batch.v, batch.intensity)
+    peak = np.exp(np.asarray(peak, float))
+    err = np.asarray(batch.err, float)
+    sd = np.asarray(mo.mixture_sigma(), float)
+    z = (err - np.asarray(mo.mixture_mean(), float)) / sd
+    out = np.max(np.abs(z), axis=1) > z_limit
+    # The model's chance of the same event: per axis a normal of std s (in
+    # units of the regular std) passes z_limit with probability 2 Phi(-z/s).
+    sigma = np.asarray(mo.sigma, float)
+    branch = np.maximum(sd**2 - sigma**2, 0.0)
+    s_out = np.sqrt(params.outlier_scale**2 * sigma**2 + branch) / sd
+    p_reg = 1.0 - (1.0 - 2.0 * stats.norm.sf(z_limit)) ** 3
+    p_big = 1.0 - np.prod(1.0 - 2.0 * stats.norm.sf(z_limit / s_out), axis=1)
+    pi = np.asarray(mo.p_outlier, float)
+    model_rate = (1.0 - pi) * p_reg + pi * p_big
+    sides = det["side"].to_numpy() if "side" in det.columns else np.full(len(det), "-")
+    k = np.digitize(peak, edges[1:-1])
+    rows = []
+    for side in sorted(set(sides)):
+        for b in range(len(edges) - 1):
+            m = (sides == side) & (k == b)
+            n = int(m.sum())
+            if n == 0:
+                continue
+            hits = int(out[m].sum())
+            lo, hi = wilson_interval(hits, n)
+            rows.append({"side": side, "exposure_lo": edges[b], "exposure_hi": edges[b + 1], "n": n,
+                         "pipe_rate": hits / n, "pipe_lo": lo, "pipe_hi": hi,
+                         "model_rate": float(model_rate[m].mean()), "model_p_outlier": float(pi[m].mean())})
+    return pd.DataFrame(rows, columns=columns)
+
+
+def _outliers_md(table) -> str:
+    """The onset table as Markdown, with how to read it."""
+    head = ["# Outliers versus exposure", "",
+            (f"Detected images whose error passes {OUTLIER_Z:g} model standard deviations (without outliers) on "
+             "any axis, per camera side and bin of the brightest dot's model exposure: the pipeline's rate with "
+             "its 95 % Wilson interval, and the model's rate of the same event. Where the pipeline's interval "
+             "excludes the model's rate, the model's blooming-outlier onset (`dot_outlier_exposure`) or its "
+             "size (`dot_saturated_outlier_prob`) does not hold there."), ""]
+    if table.empty:
+        return "\n".join(head + ["No detected images.", ""])
+    t = table.assign(exposure=[f"{a:g}-{b:g}" for a, b in zip(table["exposure_lo"], table["exposure_hi"])],
+                     pipeline=[f"{r:.3f} [{lo:.3f}, {hi:.3f}]" for r, lo, hi in
+                               zip(table["pipe_rate"], table["pipe_lo"], table["pipe_hi"])])
+    md = _markdown(t, ["side", "exposure", "n", "pipeline", "model_rate", "model_p_outlier"],
+                   ["side", "brightest dot exposure", "detected", "pipeline outlier rate [95 %]", "model rate",
+                    "model outlier weight"], digits=3)
+    return "\n".join(head + [md, ""])
+
+
 # ---------------------------------------------------------------------------
 # Figures
 # ---------------------------------------------------------------------------
-def _figures(images, cells, out: Path) -> list[str]:
+def _figures(images, cells, out: Path, onset=None) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -1006,7 +1116,32 @@ def _figures(images, cells, out: Path) -> list[str]:
     fig.savefig(out / "spread_vs_range.png", dpi=110)
     plt.close(fig)
     files.append("spread_vs_range.png")
+    if onset is not None and len(onset):
+        files.append(_onset_figure(onset, out, plt))
     return files
+
+
+def _onset_figure(onset, out: Path, plt) -> str:
+    """Outlier rate vs the brightest dot's exposure, pipeline (with intervals) and model, per side."""
+    fig, a = plt.subplots(figsize=(6.5, 4.2))
+    for i, (side, g) in enumerate(onset.groupby("side")):
+        # A bin is drawn at its centre; the open-ended last one at its lower edge.
+        hi = np.where(np.isfinite(g["exposure_hi"]), g["exposure_hi"], g["exposure_lo"])
+        x = 0.5 * (g["exposure_lo"].to_numpy(float) + hi)
+        col = f"C{i}"
+        name = {"l": "left", "r": "right"}.get(side, side)
+        a.errorbar(x, g["pipe_rate"], yerr=[g["pipe_rate"] - g["pipe_lo"], g["pipe_hi"] - g["pipe_rate"]],
+                   fmt="o", color=col, ms=4, capsize=2, label=f"{name}: pipeline")
+        a.plot(x, g["model_rate"], "-", color=col, label=f"{name}: model")
+    a.set_xlabel("brightest dot's exposure (model)")
+    a.set_ylabel(f"fraction of detected images beyond {OUTLIER_Z:g} sd")
+    a.set_ylim(-0.02, 1.0)
+    a.legend(fontsize=7)
+    a.set_title("Blooming outliers: where they start")
+    fig.tight_layout()
+    fig.savefig(out / "outlier_onset.png", dpi=110)
+    plt.close(fig)
+    return "outlier_onset.png"
 
 
 # ---------------------------------------------------------------------------
@@ -1381,7 +1516,11 @@ def _analyse(images, out: Path, wall: float, load_start: str, header: str, steps
     files += ["images.csv", "cells.csv", "acceptance.csv", "cells.md", "calibration.md", "performance.md",
               "noise_params.json",
               "noise_params_target.json"]
-    files += _figures(images, cells, out)
+    onset = outlier_onset_table(images, res.params)
+    onset.to_csv(out / "outliers.csv", index=False)
+    (out / "outliers.md").write_text(_outliers_md(onset), encoding="utf-8")
+    files += ["outliers.csv", "outliers.md"]
+    files += _figures(images, cells, out, onset)
     t_report = time.perf_counter() - t_stage
     t_matched = time.perf_counter()
     if matched:
@@ -1399,7 +1538,10 @@ def _analyse(images, out: Path, wall: float, load_start: str, header: str, steps
                "(the target-level model with fabrication shape terms, for comparison), "
                "`acceptance.csv`: the fits, the split, the acceptance table"),
               "- `images.csv`: one row per rendered image (the calibration's input)",
-              "- `errors_hist_qq.png`, `detection_vs_range.png`, `spread_vs_range.png`: figures",
+              ("- `outliers.md` / `outliers.csv`: how often the errors are outliers, pipeline vs model, by the "
+               "brightest dot's exposure and camera side"),
+              ("- `errors_hist_qq.png`, `detection_vs_range.png`, `spread_vs_range.png`, `outlier_onset.png`: "
+               "figures"),
               "- `performance.md`: images per second", "",
               "## Acceptance on the held-out cells", "",
               "Calibrated (with `fab_shape`, `noise_params.json`):", "", _summary_md(summ), "",

@@ -186,7 +186,8 @@ def test_tiny_rendered_grid_calibrates_and_reports(tmp_path, plan):
     assert cal.nll_end < cal.nll_start
     for name in ("images.csv", "cells.csv", "cells.md", "calibration.md", "noise_params.json",
                  "noise_params_target.json", "acceptance.csv", "performance.md", "report.md", "errors_hist_qq.png",
-                 "detection_vs_range.png", "spread_vs_range.png"):
+                 "detection_vs_range.png", "spread_vs_range.png", "outliers.csv", "outliers.md",
+                 "outlier_onset.png"):
         path = tmp_path / name
         assert path.is_file() and path.stat().st_size > 0, name
         assert name in res["files"]
@@ -453,3 +454,42 @@ def test_spread_interval_covers_heavy_tailed_spreads():
     assert wide / reps >= 0.85 and normal / reps <= 0.80, (wide / reps, normal / reps)
     # Light tails: the normal interval itself.
     assert _spread_ci(1.0, 100, kurtosis=-0.5) == _spread_ci(1.0, 100)
+
+
+def test_outlier_onset_table_shows_where_the_outliers_start():
+    """validate.outlier_onset_table: agrees with the model that drew the table, exposes one without the onset.
+
+    The table is drawn (seed 11, 150 poses per cell, 12 in) from a model whose
+    images turn into 5x outliers with probability 0.6 once the brightest dot
+    passes exposure 1; intensities 0.5 and 1.6 put its images well below and
+    well above that. Against the drawing model no bin of 30 images or more
+    has its 95 % interval miss the model's rate by more than 0.03 (Wilson
+    intervals of a correct model miss about 1 bin in 20). Against the same
+    model with ``dot_saturated_outlier_prob`` 0, every bright bin (exposure
+    > 1.05) lies above the model's rate, and a dim bin does not.
+    """
+    from asal_batch import validate as V
+
+    truth = TRUE_DOT.replace(outlier_prob=0.0, dot_saturated_outlier_prob=0.6, dot_outlier_exposure=1.0,
+                             exposure_bleed=6.0)
+    table = K.synthetic_table(truth, [12.0], [0.5, 1.6], [0.0], 150, seed=11)
+    onset = V.outlier_onset_table(table, truth)
+    assert set(onset.columns) >= {"side", "exposure_lo", "exposure_hi", "n", "pipe_rate", "pipe_lo", "pipe_hi",
+                                  "model_rate"}
+    assert onset["n"].sum() == int(table["detected"].sum())
+    big = onset[onset["n"] >= 30]
+    bright, dim = big[big["exposure_lo"] >= 1.05], big[big["exposure_hi"] <= 0.95]
+    assert len(bright) and len(dim), onset
+    assert (bright["model_rate"] > 0.3).all() and (dim["model_rate"] < 0.01).all(), onset
+    gap = np.maximum(big["pipe_lo"] - big["model_rate"], big["model_rate"] - big["pipe_hi"])
+    assert (gap < 0.03).all(), onset
+
+    no_onset = V.outlier_onset_table(table, truth.replace(dot_saturated_outlier_prob=0.0))
+    nb = no_onset[(no_onset["n"] >= 30) & (no_onset["exposure_lo"] >= 1.05)]
+    nd = no_onset[(no_onset["n"] >= 30) & (no_onset["exposure_hi"] <= 0.95)]
+    assert len(nb) and (nb["pipe_lo"] > nb["model_rate"]).all(), no_onset
+    assert (nd["pipe_lo"] <= nd["model_rate"]).all(), no_onset
+    with pytest.raises(ValueError, match="z_limit"):
+        V.outlier_onset_table(table, truth, z_limit=0.0)
+    with pytest.raises(ValueError, match="bins"):
+        V.outlier_onset_table(table, truth, bins=(1.0,))
