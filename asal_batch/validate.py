@@ -452,6 +452,19 @@ def _rotation(rx: float, ry: float, rz: float) -> np.ndarray:
     return mz @ my @ mx
 
 
+def _pose_perturbation(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """An image's camera pose perturbation: the first draws of its generator (position [m], angles [rad])."""
+    return rng.normal(0.0, POSE_SIGMA_IN * C.INCH, 3), np.radians(rng.normal(0.0, POSE_ROT_SIGMA_DEG, 3))
+
+
+def _perturbed(nominal: np.ndarray, d_pos: np.ndarray, d_rot: np.ndarray) -> np.ndarray:
+    """The nominal tool pose moved and turned by a perturbation, in its own frame."""
+    pose = nominal.copy()
+    pose[:3, :3] = nominal[:3, :3] @ _rotation(*d_rot)
+    pose[:3, 3] = nominal[:3, 3] + nominal[:3, :3] @ d_pos
+    return pose
+
+
 def _image_rows(shooter: InstallShooter, cell: Cell, cell_index: int, image: int, seed: int,
                 pipeline: P.PipelineParams | None = None) -> list[dict]:
     """Render one perturbed pose of a cell (both cameras) and run the pipeline on each image."""
@@ -462,8 +475,7 @@ def _image_rows(shooter: InstallShooter, cell: Cell, cell_index: int, image: int
     # Every draw of an image depends on (seed, cell, image) only: any image can be
     # re-rendered alone, whatever order or process rendered the others.
     rng = np.random.default_rng([int(seed), int(cell_index), int(image)])
-    d_pos = rng.normal(0.0, POSE_SIGMA_IN * C.INCH, 3)
-    d_rot = np.radians(rng.normal(0.0, POSE_ROT_SIGMA_DEG, 3))
+    d_pos, d_rot = _pose_perturbation(rng)
     fab = {}
     for side in ("l", "r"):
         dots = rng.normal(0.0, cell.dot_sigma_in * C.INCH, (len(C.TARGET_DOTS_IN), 2))
@@ -478,10 +490,7 @@ def _image_rows(shooter: InstallShooter, cell: Cell, cell_index: int, image: int
     # The system's belief: the nominal pose; the database expectations come from it.
     shooter.set_pose(nominal)
     belief = {side: shooter.camera(side) for side in sides}
-    pose = nominal.copy()
-    pose[:3, :3] = nominal[:3, :3] @ _rotation(*d_rot)
-    pose[:3, 3] = nominal[:3, 3] + nominal[:3, :3] @ d_pos
-    shooter.set_pose(pose)
+    shooter.set_pose(_perturbed(nominal, d_pos, d_rot))
     rows = []
     for side in sides:
         expected = shooter.expected(side, *belief[side])
@@ -998,6 +1007,121 @@ def outlier_onset_table(images, params, z_limit: float = OUTLIER_Z,
                          "pipe_rate": hits / n, "pipe_lo": lo, "pipe_hi": hi,
                          "model_rate": float(model_rate[m].mean()), "model_p_outlier": float(pi[m].mean())})
     return pd.DataFrame(rows, columns=columns)
+
+
+#: Farthest a blob's centroid may lie from a dot's projection to be that dot
+#: in :func:`bloom_centroid_shifts` [px]: a dot is 8-20 px across.
+_DOT_MATCH_PX = 3.0
+
+
+def bloom_centroid_shifts(exposures: Sequence[float], lens: str = C.DEFAULT_LENS, range_in: float = 10.5,
+                          poses: int = 20, seed: int = 1, plan=None, install: int = DEFAULT_INSTALL,
+                          shooter: InstallShooter | None = None):
+    """How far the CCD's bloom moves each dot's centroid, per camera side, at a set brightest-dot exposure.
+
+    The poses are those of the full grid's variable-light, perfect-target
+    cell at ``(lens, range_in)`` (with ``seed`` 1, the shipped table's). For
+    each pose, side and exposure ``E`` the housing intensity is set so that
+    the model's brightest dot has exposure ``E`` (a dot's radiance is the
+    housing's times the intensity plus the room light's,
+    :func:`~asal_batch.sensing.noise.dot_log_exposures`), the camera is
+    rendered, and the image is exposed twice with the same CCD noise: with
+    the CCD model's bloom and without it (``bloom_px_per_fullwell`` 0). The
+    pipeline's blobs of both are matched to the dots' projections; a dot's
+    shift is its centroid with bloom less without. Where the blooming
+    outliers start (:func:`outlier_onset_table`), these shifts say which
+    dots moved and how.
+
+    Args:
+        exposures: Brightest-dot exposures to set (model units, 1 = a dot
+            facing the camera on its axis at the VAP range at intensity 1).
+        lens: Lens key.
+        range_in: Range of the cell [in] (one of the grid's).
+        poses: Poses (the cell's first images).
+        seed: Seed of the grid's draws.
+        plan: Assembly plan (the default plan if None).
+        install: Install number.
+        shooter: A renderer of that install and lens to reuse (made if None).
+
+    Returns:
+        DataFrame, one row per matched dot: ``side``, ``exposure``, ``pose``,
+        ``dot``, ``dot_exposure`` (the model's exposure of that dot),
+        ``intensity``, ``dx_px``, ``dy_px`` (image x and y, y along the CCD
+        columns).
+
+    Raises:
+        ValueError: For no such cell, a non-positive exposure or ``poses`` < 1.
+    """
+    import dataclasses as dc
+
+    import jax.numpy as jnp
+    import pandas as pd
+
+    from asal_batch.sensing import ccd
+    from asal_batch.sensing import noise as N
+    from asal_batch.sensing.camera import intrinsics
+
+    exposures = [float(e) for e in exposures]
+    if not exposures or not all(math.isfinite(e) and e > 0.0 for e in exposures):
+        raise ValueError(f"exposures must be positive numbers, got {exposures!r}")
+    if int(poses) < 1:
+        raise ValueError(f"poses must be >= 1, got {poses!r}")
+    grid = build_grid("full")
+    found = [(i, c) for i, c in enumerate(grid) if c.lens == lens and c.range_in == float(range_in)
+             and c.lighting == "variable" and c.dot_sigma_in == 0.0 and c.mask_sigma_in == 0.0]
+    if not found:
+        ranges = sorted({c.range_in for c in grid})
+        raise ValueError(f"no variable-light perfect-target cell for lens {lens!r} at {range_in!r} in "
+                         f"(ranges: {ranges})")
+    ci, cell = found[0]
+    if shooter is None:
+        if plan is None:
+            from asal_batch.truss.script import load_plan
+
+            plan = load_plan()
+        shooter = InstallShooter(plan, install, lens)
+    intr = intrinsics(lens)
+    with_bloom = ccd.CCDParams()
+    without = dc.replace(with_bloom, bloom_px_per_fullwell=0.0)
+    nominal = shooter.tool_pose(cell.range_in)
+    rows = []
+    for k in range(int(poses)):
+        rng = np.random.default_rng([int(seed), int(ci), int(k)])
+        shooter.set_pose(_perturbed(nominal, *_pose_perturbation(rng)))
+        for side in shooter.sides:
+            shooter.set_fabrication(side)
+            pos, rot = shooter.camera(side)
+            fr = shooter.target_frame(side)
+            p_c, u_c, v_c = (jnp.asarray((fr["centre"] - pos) @ rot), jnp.asarray(fr["u"] @ rot),
+                             jnp.asarray(fr["v"] @ rot))
+            # Exposure is linear in the intensity: housing * I + room.
+            e1 = np.exp(np.asarray(N.dot_log_exposures(p_c, u_c, v_c, 1.0)[0], float))
+            e0 = np.exp(np.asarray(N.dot_log_exposures(p_c, u_c, v_c, 0.0)[0], float))
+            j = int(np.argmax(e1))
+            dots_c = (fr["dots"] - pos) @ rot
+            px = np.stack([intr.cx + intr.f_px * dots_c[:, 0] / dots_c[:, 2],
+                           intr.cy + intr.f_px * dots_c[:, 1] / dots_c[:, 2]], axis=1)
+            for e in exposures:
+                intensity = (e - e0[j]) / (e1[j] - e0[j])
+                if intensity < 0.0:
+                    continue  # the room light alone is brighter
+                shooter.set_intensity(intensity)
+                rad = shooter.radiance(side)
+                cents = []
+                for params in (with_bloom, without):
+                    img = ccd.expose(rad, params, rng=np.random.default_rng([int(seed), int(ci), k, 7]))
+                    blobs, _ = P.find_blobs(img)
+                    cents.append(np.array([b.centroid for b in blobs], float).reshape(-1, 2))
+                for d in range(len(px)):
+                    near = [c[np.argmin(np.linalg.norm(c - px[d], axis=1))] if len(c) else None for c in cents]
+                    if any(c is None or np.linalg.norm(c - px[d]) > _DOT_MATCH_PX for c in near):
+                        continue
+                    rows.append({"side": side, "exposure": e, "pose": k, "dot": d,
+                                 "dot_exposure": float(intensity * (e1[d] - e0[d]) + e0[d]),
+                                 "intensity": float(intensity), "dx_px": float(near[0][0] - near[1][0]),
+                                 "dy_px": float(near[0][1] - near[1][1])})
+    return pd.DataFrame(rows, columns=["side", "exposure", "pose", "dot", "dot_exposure", "intensity", "dx_px",
+                                       "dy_px"])
 
 
 def _outliers_md(table) -> str:

@@ -328,3 +328,31 @@ def test_annotate_draws(shoot):
     assert np.count_nonzero(np.any(out != image[..., None], axis=2)) > 200
     failed = P.annotate(image, P.PoseResult(status="no_target", message="none"))
     assert failed.shape == out.shape
+
+
+def test_bloom_moves_a_dot_only_once_its_plateau_passes_the_first_bloom_level(install5_shooter):
+    """validate.bloom_centroid_shifts: no shift below the CCD's first bloom level, a column shift at it.
+
+    The brightest pixel of a dot is 1.13 times its model exposure (gain and
+    the lamps), and the CCD model blooms from 1.1 full wells: at a
+    brightest-dot exposure of 0.9 no pixel blooms and every centroid is the
+    same with and without bloom (to 1e-9 px); at 0.98 the dots lit within a
+    percent of it (model exposure 0.975-0.985) move along the CCD columns by
+    more than 0.05 px on average (seen: 0.18-0.23 px over 12 poses), while
+    their moves across the columns stay smaller. 3 poses of the 12 mm, 10.5 in
+    cell, seed 1.
+    """
+    from asal_batch.validate import bloom_centroid_shifts
+
+    df = bloom_centroid_shifts([0.9, 0.98], lens="12mm", range_in=10.5, poses=3, shooter=install5_shooter)
+    low = df[df["exposure"] == 0.9]
+    assert len(low) == 3 * 5 * len(install5_shooter.sides), low
+    assert np.all(np.abs(low[["dx_px", "dy_px"]].to_numpy()) < 1e-9), low
+    hit = df[(df["exposure"] == 0.98) & df["dot_exposure"].between(0.975, 0.985)]
+    assert len(hit) >= 3, df
+    assert hit["dy_px"].abs().mean() > 0.05, hit
+    assert hit["dy_px"].abs().mean() > hit["dx_px"].abs().mean(), hit
+    with pytest.raises(ValueError, match="no variable-light"):
+        bloom_centroid_shifts([1.0], range_in=11.0, poses=1, shooter=install5_shooter)
+    with pytest.raises(ValueError, match="exposures"):
+        bloom_centroid_shifts([0.0], poses=1, shooter=install5_shooter)
