@@ -338,7 +338,7 @@ def test_bloom_moves_a_dot_only_once_its_plateau_passes_the_first_bloom_level(in
     brightest-dot exposure of 0.9 no pixel blooms and every centroid is the
     same with and without bloom (to 1e-9 px); at 0.98 the dots lit within a
     percent of it (model exposure 0.975-0.985) move along the CCD columns by
-    more than 0.05 px on average (seen: 0.18-0.23 px over 12 poses), while
+    more than 0.05 px on average (seen: 0.15-0.23 px over 12 poses), while
     their moves across the columns stay smaller. 3 poses of the 12 mm, 10.5 in
     cell, seed 1.
     """
