@@ -971,28 +971,31 @@ def outlier_onset_table(images, params, z_limit: float = OUTLIER_Z,
         raise ValueError(f"bins must be at least two increasing edges, got {bins!r}")
     columns = ["side", "exposure_lo", "exposure_hi", "n", "pipe_rate", "pipe_lo", "pipe_hi", "model_rate",
                "model_p_outlier"]
-    det = images[images["detected"].astype(bool)].reset_index(drop=True)
-    if det.empty:
+    det_mask = images["detected"].to_numpy().astype(bool)
+    if not det_mask.any():
         return pd.DataFrame(columns=columns)
-    batch = K.batch_from_table(det)
+    # The whole table, as add_predictions batches it: the jitted pose solves
+    # and moments are then reused at that shape instead of compiled again for
+    # the detected subset; the undetected rows are dropped after.
+    batch = K.batch_from_table(images)
     mo = K.image_moments(params, batch)
     peak = jax.vmap(lambda p, u, v, i: N.exposure_terms(params, p, u, v, i).peak)(
         batch.p, batch.u, batch.v, batch.intensity)
-    peak = np.exp(np.asarray(peak, float))
-    err = np.asarray(batch.err, float)
-    sd = np.asarray(mo.mixture_sigma(), float)
-    z = (err - np.asarray(mo.mixture_mean(), float)) / sd
+    peak = np.exp(np.asarray(peak, float))[det_mask]
+    err = np.asarray(batch.err, float)[det_mask]
+    sd = np.asarray(mo.mixture_sigma(), float)[det_mask]
+    z = (err - np.asarray(mo.mixture_mean(), float)[det_mask]) / sd
     out = np.max(np.abs(z), axis=1) > z_limit
     # The model's chance of the same event: per axis a normal of std s (in
     # units of the regular std) passes z_limit with probability 2 Phi(-z/s).
-    sigma = np.asarray(mo.sigma, float)
+    sigma = np.asarray(mo.sigma, float)[det_mask]
     branch = np.maximum(sd**2 - sigma**2, 0.0)
     s_out = np.sqrt(params.outlier_scale**2 * sigma**2 + branch) / sd
     p_reg = 1.0 - (1.0 - 2.0 * stats.norm.sf(z_limit)) ** 3
     p_big = 1.0 - np.prod(1.0 - 2.0 * stats.norm.sf(z_limit / s_out), axis=1)
-    pi = np.asarray(mo.p_outlier, float)
+    pi = np.asarray(mo.p_outlier, float)[det_mask]
     model_rate = (1.0 - pi) * p_reg + pi * p_big
-    sides = det["side"].to_numpy() if "side" in det.columns else np.full(len(det), "-")
+    sides = images["side"].to_numpy()[det_mask] if "side" in images.columns else np.full(len(pi), "-")
     k = np.digitize(peak, edges[1:-1])
     rows = []
     for side in sorted(set(sides)):
@@ -1010,7 +1013,9 @@ def outlier_onset_table(images, params, z_limit: float = OUTLIER_Z,
 
 
 #: Farthest a blob's centroid may lie from a dot's projection to be that dot
-#: in :func:`bloom_centroid_shifts` [px]: a dot is 8-20 px across.
+#: in :func:`bloom_centroid_shifts` [px]: a dot image is 9 px (6 mm lens,
+#: 12 in) to 37 px (12 mm, 5.75 in) across (9-10 px radius measured at
+#: 10.5 in on the 12 mm lens, scaled by focal length / range).
 _DOT_MATCH_PX = 3.0
 
 
@@ -1059,7 +1064,7 @@ def bloom_centroid_shifts(exposures: Sequence[float], lens: str = C.DEFAULT_LENS
 
     from asal_batch.sensing import ccd
     from asal_batch.sensing import noise as N
-    from asal_batch.sensing.camera import intrinsics
+    from asal_batch.sensing.camera import intrinsics, project
 
     exposures = [float(e) for e in exposures]
     if not exposures or not all(math.isfinite(e) and e > 0.0 for e in exposures):
@@ -1098,9 +1103,7 @@ def bloom_centroid_shifts(exposures: Sequence[float], lens: str = C.DEFAULT_LENS
             e1 = np.exp(np.asarray(N.dot_log_exposures(p_c, u_c, v_c, 1.0)[0], float))
             e0 = np.exp(np.asarray(N.dot_log_exposures(p_c, u_c, v_c, 0.0)[0], float))
             j = int(np.argmax(e1))
-            dots_c = (fr["dots"] - pos) @ rot
-            px = np.stack([intr.cx + intr.f_px * dots_c[:, 0] / dots_c[:, 2],
-                           intr.cy + intr.f_px * dots_c[:, 1] / dots_c[:, 2]], axis=1)
+            px = np.asarray(project((fr["dots"] - pos) @ rot, intr), float)
             for e in exposures:
                 intensity = (e - e0[j]) / (e1[j] - e0[j])
                 if intensity < 0.0:
