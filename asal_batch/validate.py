@@ -878,14 +878,18 @@ def exact_model_misses(images, params, reps: int = 200, seed: int = 0,
     """
     from asal_batch.sensing import calibrate as K
 
-    held = images[images["split"] == "held_out"].reset_index(drop=True)
-    mo = K.image_moments(params, K.batch_from_table(held))
-    p_det = np.asarray(mo.p_detect, float)
-    mean, alt = np.asarray(mo.mean, float), np.asarray(mo.mean_alt, float)
-    sigma, p_alt = np.asarray(mo.sigma, float), np.asarray(mo.p_alt, float)
-    p_out, scale = np.asarray(mo.p_outlier, float), float(params.outlier_scale)
-    pred_sd = np.asarray(mo.predictive_sigma(params.outlier_scale), float)
-    mix_mean = np.asarray(mo.mixture_mean(), float)
+    is_held = images["split"].to_numpy() == "held_out"
+    held = images[is_held].reset_index(drop=True)
+    # The whole table, as add_predictions batches it (its compiled shape is
+    # reused), then the held-out rows.
+    mo = K.image_moments(params, K.batch_from_table(images))
+
+    def rows(x):
+        return np.asarray(x, float)[is_held]
+
+    p_det, mean, alt, sigma = rows(mo.p_detect), rows(mo.mean), rows(mo.mean_alt), rows(mo.sigma)
+    p_alt, p_out, scale = rows(mo.p_alt), rows(mo.p_outlier), float(params.outlier_scale)
+    pred_sd, mix_mean = rows(mo.predictive_sigma(params.outlier_scale)), rows(mo.mixture_mean())
     det = held["detected"].to_numpy(bool)
     # Per cell: its images, the detected ones judged, and the model's spread over them
     # (fixed: the draws do not change which poses the pipeline detected).
