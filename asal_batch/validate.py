@@ -1055,8 +1055,10 @@ def bloom_centroid_shifts(exposures: Sequence[float], lens: str = C.DEFAULT_LENS
     Returns:
         DataFrame, one row per matched dot: ``side``, ``exposure``, ``pose``,
         ``dot``, ``dot_exposure`` (the model's exposure of that dot),
-        ``intensity``, ``dx_px``, ``dy_px`` (image x and y, y along the CCD
-        columns).
+        ``intensity``, ``x_px``, ``y_px`` (the dot centre's projection),
+        ``dx_px``, ``dy_px`` (its move along image x and y, y along the CCD
+        columns). :func:`bloom_scale_changes` reads the pattern's scale
+        change from them.
 
     Raises:
         ValueError: For no such cell, a non-positive exposure or ``poses`` < 1.
@@ -1125,10 +1127,53 @@ def bloom_centroid_shifts(exposures: Sequence[float], lens: str = C.DEFAULT_LENS
                         continue
                     rows.append({"side": side, "exposure": e, "pose": k, "dot": d,
                                  "dot_exposure": float(intensity * (e1[d] - e0[d]) + e0[d]),
-                                 "intensity": float(intensity), "dx_px": float(near[0][0] - near[1][0]),
+                                 "intensity": float(intensity), "x_px": float(px[d][0]), "y_px": float(px[d][1]),
+                                 "dx_px": float(near[0][0] - near[1][0]),
                                  "dy_px": float(near[0][1] - near[1][1])})
-    return pd.DataFrame(rows, columns=["side", "exposure", "pose", "dot", "dot_exposure", "intensity", "dx_px",
-                                       "dy_px"])
+    return pd.DataFrame(rows, columns=["side", "exposure", "pose", "dot", "dot_exposure", "intensity", "x_px",
+                                       "y_px", "dx_px", "dy_px"])
+
+
+def bloom_scale_changes(shifts):
+    """The common part of the bloom's dot moves: the pattern's change of image scale, per image.
+
+    A move shared by all dots away from (or towards) the pattern's centre
+    changes the pattern's apparent size, which the planar pose reads as range:
+    a relative scale change ``s`` is a range error of about ``-s`` times the
+    range. Independent centroid noise hardly changes the scale (its part
+    averages over the dots); the bloom of dots lit alike moves them together.
+
+    Args:
+        shifts: :func:`bloom_centroid_shifts` output.
+
+    Returns:
+        DataFrame, one row per (side, exposure, pose) whose five dots were all
+        matched: ``scale`` (the least-squares common scale change of the
+        dots' moves about their mean position, ``sum(d . r) / sum(r . r)``,
+        ``r`` a dot's position less the dots' mean), ``dx_px`` and ``dy_px``
+        (the mean move) and ``rms_px`` (the RMS move).
+
+    Raises:
+        ValueError: If ``shifts`` lacks the dots' positions (``x_px``, ``y_px``).
+    """
+    import pandas as pd
+
+    need = {"side", "exposure", "pose", "x_px", "y_px", "dx_px", "dy_px"}
+    missing = sorted(need - set(shifts.columns))
+    if missing:
+        raise ValueError(f"shifts lacks columns {missing} (from bloom_centroid_shifts)")
+    n_dots = len(C.TARGET_DOTS_IN)
+    rows = []
+    for (side, e, k), g in shifts.groupby(["side", "exposure", "pose"], sort=True):
+        if len(g) != n_dots:
+            continue  # a dot unmatched: its move is unknown
+        pos = g[["x_px", "y_px"]].to_numpy(float)
+        mv = g[["dx_px", "dy_px"]].to_numpy(float)
+        r = pos - pos.mean(axis=0)
+        rows.append({"side": side, "exposure": e, "pose": k, "scale": float(np.sum(mv * r) / np.sum(r * r)),
+                     "dx_px": float(mv[:, 0].mean()), "dy_px": float(mv[:, 1].mean()),
+                     "rms_px": float(np.sqrt(np.mean(np.sum(mv * mv, axis=1))))})
+    return pd.DataFrame(rows, columns=["side", "exposure", "pose", "scale", "dx_px", "dy_px", "rms_px"])
 
 
 def _outliers_md(table) -> str:

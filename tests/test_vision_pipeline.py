@@ -352,7 +352,36 @@ def test_bloom_moves_a_dot_only_once_its_plateau_passes_the_first_bloom_level(in
     assert len(hit) >= 3, df
     assert hit["dy_px"].abs().mean() > 0.05, hit
     assert hit["dy_px"].abs().mean() > hit["dx_px"].abs().mean(), hit
+    # Below the bloom the pattern's scale is untouched; the reader of the scale
+    # sees every fully matched image.
+    from asal_batch.validate import bloom_scale_changes
+
+    sc = bloom_scale_changes(df)
+    assert len(sc[sc["exposure"] == 0.9]) == 3 * len(install5_shooter.sides), sc
+    assert np.all(np.abs(sc.loc[sc["exposure"] == 0.9, "scale"]) < 1e-9), sc
     with pytest.raises(ValueError, match="no variable-light"):
         bloom_centroid_shifts([1.0], range_in=11.0, poses=1, shooter=install5_shooter)
     with pytest.raises(ValueError, match="exposures"):
         bloom_centroid_shifts([0.0], poses=1, shooter=install5_shooter)
+
+
+def test_bloom_scale_changes_reads_a_common_scale_change_and_ignores_a_common_shift():
+    """validate.bloom_scale_changes on made-up moves: a 0.2 % growth about the dots' mean plus a
+    0.3 px shift reads as scale 0.002 (to 1e-12) and mean move (0.3, 0); an image with a dot
+    unmatched is dropped; a table without the dots' positions is refused."""
+    import pandas as pd
+
+    from asal_batch.validate import bloom_scale_changes
+
+    pos = np.array([[100.0, 50.0], [140.0, 52.0], [141.0, 90.0], [99.0, 91.0], [112.0, 60.0]])
+    r = pos - pos.mean(axis=0)
+    mv = 0.002 * r + np.array([0.3, 0.0])
+    rows = [{"side": "l", "exposure": 1.0, "pose": 0, "dot": j, "x_px": pos[j, 0], "y_px": pos[j, 1],
+             "dx_px": mv[j, 0], "dy_px": mv[j, 1]} for j in range(5)]
+    rows += [dict(rows[j], pose=1) for j in range(4)]  # pose 1: dot 4 unmatched
+    sc = bloom_scale_changes(pd.DataFrame(rows))
+    assert len(sc) == 1 and sc["pose"].iloc[0] == 0, sc
+    assert abs(sc["scale"].iloc[0] - 0.002) < 1e-12, sc
+    assert abs(sc["dx_px"].iloc[0] - 0.3) < 1e-12 and abs(sc["dy_px"].iloc[0]) < 1e-12, sc
+    with pytest.raises(ValueError, match="x_px"):
+        bloom_scale_changes(pd.DataFrame(rows).drop(columns=["x_px"]))
