@@ -1134,6 +1134,70 @@ def bloom_centroid_shifts(exposures: Sequence[float], lens: str = C.DEFAULT_LENS
                                        "y_px", "dx_px", "dy_px"])
 
 
+#: Brightest-dot exposures of the bloom probe that measured the model's
+#: common-move defaults (:func:`bloom_common_modes`), and the two bands they
+#: are summarised over: the CCD's first bloom level, and from its second on.
+BLOOM_PROBE_EXPOSURES = (0.97, 0.98, 0.99, 1.0, 1.02, 1.04, 1.07, 1.1, 1.15, 1.2)
+BLOOM_FIRST_BAND = (0.975, 1.05)
+BLOOM_SECOND_BAND = (1.05, math.inf)
+
+
+def bloom_common_modes(shifts) -> dict[str, float]:
+    """The bloom's common dot moves, summarised as the statistical model's ``dot_bloom_common_*`` terms.
+
+    From :func:`bloom_centroid_shifts` output (several cells may be
+    concatenated): per image (side, exposure, pose and, where present, lens
+    and range) the common radial move (:func:`bloom_scale_changes`' scale
+    times the dots' RMS image radius) and the mean move along x and y; their
+    RMS over the images whose brightest-dot exposure lies in
+    :data:`BLOOM_FIRST_BAND`, and the ratio of the RMS in
+    :data:`BLOOM_SECOND_BAND` to it. The shipped defaults come from
+    ``bloom_common_modes(pd.concat([bloom_centroid_shifts(BLOOM_PROBE_EXPOSURES,
+    lens, r, poses=12).assign(lens=lens, range_in=r) for lens in ("12mm",
+    "6mm") for r in (12.0, 9.0)]))``, the fit ranges.
+
+    Args:
+        shifts: :func:`bloom_centroid_shifts` rows.
+
+    Returns:
+        ``radial_px``, ``x_px``, ``y_px`` (first band),
+        ``second_gain_radial``, ``second_gain_x``, ``second_gain_y`` and
+        ``n_first``, ``n_second`` (images per band).
+
+    Raises:
+        ValueError: If no image falls in the first band.
+    """
+    keys = [k for k in ("lens", "range_in") if k in shifts.columns]
+    parts = []
+    for key, g in (shifts.groupby(keys, sort=True) if keys else [((), shifts)]):
+        sc = bloom_scale_changes(g)
+        pos = g[["side", "exposure", "pose", "x_px", "y_px"]]
+        radius = pos.groupby(["side", "exposure", "pose"]).apply(
+            lambda d: float(np.sqrt(np.mean(np.sum((d[["x_px", "y_px"]].to_numpy(float)
+                                                     - d[["x_px", "y_px"]].to_numpy(float).mean(axis=0)) ** 2,
+                                                    axis=1)))), include_groups=False)
+        sc = sc.join(radius.rename("radius_px"), on=["side", "exposure", "pose"])
+        sc["radial_px"] = sc["scale"] * sc["radius_px"]
+        parts.append(sc)
+    import pandas as pd
+
+    sc = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=["exposure"])
+
+    def rms(band):
+        b = sc[(sc["exposure"] >= band[0]) & (sc["exposure"] < band[1])]
+        return len(b), {ax: float(np.sqrt(np.mean(np.square(b[col])))) if len(b) else math.nan
+                        for ax, col in (("radial", "radial_px"), ("x", "dx_px"), ("y", "dy_px"))}
+
+    n1, first = rms(BLOOM_FIRST_BAND)
+    if n1 == 0:
+        raise ValueError(f"no probe image at a brightest-dot exposure in {BLOOM_FIRST_BAND}")
+    n2, second = rms(BLOOM_SECOND_BAND)
+    out = {f"{ax}_px": first[ax] for ax in ("radial", "x", "y")}
+    out.update({f"second_gain_{ax}": second[ax] / first[ax] for ax in ("radial", "x", "y")})
+    out.update(n_first=float(n1), n_second=float(n2))
+    return out
+
+
 def bloom_scale_changes(shifts):
     """The common part of the bloom's dot moves: the pattern's change of image scale, per image.
 

@@ -312,3 +312,41 @@ def test_oversize_constants_follow_the_camera_and_pipeline():
     reach_along = a / math.sqrt(t[0] ** 2 + (t[1] / c.bloom_column_stretch) ** 2)
     assert 2.0 * reach_along == pytest.approx(N.BLEED_GAP)
     assert 0.8 < N.PAIR_REACH_RADII < 0.95
+
+
+def test_bloom_common_moves_are_drawn_as_the_moments_say():
+    """The bloom's common dot moves (scale and shift of the whole pattern, ``dot_bloom_common_*``).
+
+    A table drawn from the dot-level model (``calibrate.synthetic_table``, seed 3,
+    1,500 images at 10 in, lit so that the brightest dot is past the CCD's second
+    bloom level) with almost no independent centroid noise: the errors divided by
+    the moments' predicted std have a mean square of 1 per axis (within 0.15, about
+    5 sampling sigma; with the moves off the errors are mostly float32 round-off
+    of the pose solve, 1.06 / 1.33 / 0.95 there, so not checked), and their std is more
+    than 5 times that of the same draws with the common moves off, so the draws
+    do carry them. Below the first bloom
+    level the weight is 0.
+    """
+    from asal_batch.sensing import calibrate as K
+
+    tv = _target([0.0, 0.0, 10.0 * INCH], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0])
+    e1, e0 = (np.exp(np.asarray(N.dot_log_exposures(tv.centre, tv.u, tv.v, i)[0])).max() for i in (1.0, 0.0))
+    intensity = float((1.15 - e0) / (e1 - e0))  # brightest dot at exposure 1.15
+    base = N.NoiseModelParams(dot_model=1.0, exposure_model=1.0, bleed_reach_law=1.0, dot_sigma_px=1e-3,
+                              exposure_bleed=10.0, exposure_oversize=10.0)
+    on = base.replace(dot_bloom_common_radial_px=0.5, dot_bloom_common_x_px=0.3, dot_bloom_common_y_px=0.4)
+    off = base.replace(dot_bloom_common_radial_px=0.0, dot_bloom_common_x_px=0.0, dot_bloom_common_y_px=0.0)
+    sd = {}
+    for name, params in (("on", on), ("off", off)):
+        t = K.synthetic_table(params, [10.0], [intensity], [0.0], 1500, seed=3, pose_sigma_in=0.1, tilt_sigma_deg=2.0)
+        t = t[t["detected"].astype(bool)]
+        assert len(t) > 1400, len(t)
+        mo = K.image_moments(params, K.batch_from_table(t))
+        err = t[["est_x_m", "est_y_m", "est_z_m"]].to_numpy() - t[["true_x_m", "true_y_m", "true_z_m"]].to_numpy()
+        if name == "on":  # (off, the errors are float32 round-off of the pose solve)
+            z = (err - np.asarray(mo.mixture_mean())) / np.asarray(mo.predictive_sigma(params.outlier_scale))
+            np.testing.assert_allclose(np.mean(z**2, axis=0), 1.0, atol=0.15)
+        sd[name] = err.std(axis=0)
+    assert np.all(sd["on"] > 5.0 * sd["off"]), sd
+    w = N.dot_bloom_common_weight(on, jnp.log(jnp.asarray([0.95, 1.02, 1.15])))
+    np.testing.assert_allclose(np.asarray(w), [0.0, 1.0, N.DOT_BLOOM_SECOND_GAIN], atol=0.01)

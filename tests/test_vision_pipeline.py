@@ -385,3 +385,31 @@ def test_bloom_scale_changes_reads_a_common_scale_change_and_ignores_a_common_sh
     assert abs(sc["dx_px"].iloc[0] - 0.3) < 1e-12 and abs(sc["dy_px"].iloc[0]) < 1e-12, sc
     with pytest.raises(ValueError, match="x_px"):
         bloom_scale_changes(pd.DataFrame(rows).drop(columns=["x_px"]))
+
+
+def test_bloom_common_modes_summarise_the_probe_per_band():
+    """validate.bloom_common_modes on made-up probe rows: images whose dots all grow by 0.1 % and
+    shift by (0.02, 0.04) px in the first band, and by three times that in the second, give the
+    radial move 0.001 x the dots' RMS radius, x 0.02, y 0.04 and second-band gains of 3 (to 1e-9);
+    rows with no first-band image are refused."""
+    import pandas as pd
+
+    from asal_batch.validate import bloom_common_modes
+
+    pos = np.array([[100.0, 50.0], [140.0, 52.0], [141.0, 90.0], [99.0, 91.0], [112.0, 60.0]])
+    r = pos - pos.mean(axis=0)
+    radius = float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
+    rows = []
+    for e, k in ((0.98, 1.0), (1.02, 1.0), (1.1, 3.0)):
+        for pose in range(3):
+            mv = k * (0.001 * r + np.array([0.02, 0.04]))
+            rows += [{"side": "r", "exposure": e, "pose": pose, "dot": j, "x_px": pos[j, 0], "y_px": pos[j, 1],
+                      "dx_px": mv[j, 0], "dy_px": mv[j, 1]} for j in range(5)]
+    out = bloom_common_modes(pd.DataFrame(rows))
+    assert abs(out["radial_px"] - 0.001 * radius) < 1e-9, out
+    assert abs(out["x_px"] - 0.02) < 1e-9 and abs(out["y_px"] - 0.04) < 1e-9, out
+    for ax in ("radial", "x", "y"):
+        assert abs(out[f"second_gain_{ax}"] - 3.0) < 1e-9, out
+    assert out["n_first"] == 6 and out["n_second"] == 3, out
+    with pytest.raises(ValueError, match="no probe image"):
+        bloom_common_modes(pd.DataFrame([row for row in rows if row["exposure"] == 1.1]))

@@ -165,6 +165,10 @@ TRANSFORMS = {
     "dot_outlier_exposure": "log",
     "dot_plane_offset_m": "mm",
     "dot_saturated_outlier_prob": "logit",
+    "dot_bloom_common_radial_px": "log",
+    "dot_bloom_common_x_px": "log",
+    "dot_bloom_common_y_px": "log",
+    "dot_bloom_common_exposure": "log",
 }
 #: Start values for parameters whose default switches their term off (a gain
 #: of 0 has no log, a limit of 1e6 px has no gradient). choice: round values
@@ -233,6 +237,12 @@ class ImageBatch(NamedTuple):
             ``dot_plane_offset_m`` (n, 3) (the offset is a fraction of a
             millimetre: the model is linear in it).
         dot_alt_offset_gain: The same for ``dot_alt`` (n, 3).
+        dot_scale_gain: Derivative of ``dot_position`` with respect to a
+            relative scale change of the dots' image points about their mean
+            (n, 3) [m] (the bloom's common radial move).
+        dot_shift_gain: Its derivative with respect to a common shift of
+            the points along image x and y (n, 3, 2) [m per normalised unit]
+            (the bloom's common shift).
         shadow_scale: Shadow multiplier (n,).
         detected: 1.0 where the pipeline reported the own target (n,).
         err: Pipeline error ``est - p`` (n, 3) [m], 0 where not detected.
@@ -257,6 +267,8 @@ class ImageBatch(NamedTuple):
     err: jnp.ndarray
     dot_offset_gain: jnp.ndarray
     dot_alt_offset_gain: jnp.ndarray
+    dot_scale_gain: jnp.ndarray | None = None
+    dot_shift_gain: jnp.ndarray | None = None
 
 
 class Moments(NamedTuple):
@@ -393,7 +405,7 @@ def batch_from_table(df) -> ImageBatch:
     # The dot-level model's geometry does not depend on the parameters: solved
     # once here, not at every step of the fit.
     (dot_position, dot_gain, dot_rms, dot_alt, dot_gap, dot_gap_gain, dot_offset_gain,
-     dot_alt_offset_gain) = _dot_geometry(p, u, v, dots, mask)
+     dot_alt_offset_gain, dot_scale_gain, dot_shift_gain) = _dot_geometry(p, u, v, dots, mask)
     f_px = np.array([C.focal_px(str(lens)) for lens in df["lens"]], dtype=np.float32)
     w, h = float(C.IMAGE_WIDTH_PX), float(C.IMAGE_HEIGHT_PX)
     ones = np.ones(n_img, np.float32)
@@ -410,8 +422,8 @@ def batch_from_table(df) -> ImageBatch:
         fab_bias=fab_bias, fab_shape=fab_shape, dot_position=dot_position, dot_gain=dot_gain,
         dot_rms=dot_rms, dot_alt=dot_alt, dot_gap=dot_gap, dot_gap_gain=dot_gap_gain,
         shadow_scale=jnp.asarray(shadow, jnp.float32), dot_offset_gain=dot_offset_gain,
-        dot_alt_offset_gain=dot_alt_offset_gain,
-        detected=jnp.asarray(detected, jnp.float32), err=jnp.asarray(err, jnp.float32))
+        dot_alt_offset_gain=dot_alt_offset_gain, dot_scale_gain=dot_scale_gain,
+        dot_shift_gain=dot_shift_gain, detected=jnp.asarray(detected, jnp.float32), err=jnp.asarray(err, jnp.float32))
 
 
 @jax.jit
@@ -431,9 +443,14 @@ def _dot_geometry(p, u, v, dots, mask):
 
         (ta, ea, tb, eb), (da, _, db, _) = jax.jvp(branches, (jnp.zeros((), p.dtype),), (jnp.ones((), p.dtype),))
         first = ea <= eb
-        return (jnp.where(first, ta, tb), N.dot_pose_sensitivity(img), jnp.minimum(ea, eb),
+        # The kept branch's position by each dot's image point: the centroid
+        # noise's sensitivity, and the derivatives by a common shift and by a
+        # scale change about the points' mean (the bloom's common moves).
+        jac = jax.jacfwd(lambda q: N.planar_pose(q)[0])(img)  # (3, n_dots, 2)
+        scale_gain = jnp.einsum("kja,ja->k", jac, img - jnp.mean(img, axis=0))
+        return (jnp.where(first, ta, tb), jnp.sqrt(jnp.sum(jac * jac, axis=1)), jnp.minimum(ea, eb),
                 jnp.where(first, tb, ta), jnp.abs(ea - eb), jnp.sqrt(jnp.sum(grad * grad)),
-                jnp.where(first, da, db), jnp.where(first, db, da))
+                jnp.where(first, da, db), jnp.where(first, db, da), scale_gain, jnp.sum(jac, axis=1))
 
     return jax.vmap(one)(p, u, v, dots, mask)
 
@@ -443,7 +460,7 @@ def _dot_geometry(p, u, v, dots, mask):
 # ---------------------------------------------------------------------------
 def _one_image(params: N.NoiseModelParams, p, u, v, n, intensity, intr, fab_bias, fab_shape, dot_position,
                dot_gain, dot_rms, dot_alt, dot_gap, dot_gap_gain, shadow_scale, dot_offset_gain,
-               dot_alt_offset_gain, use_shape: bool):
+               dot_alt_offset_gain, dot_scale_gain, dot_shift_gain, use_shape: bool):
     """Moments of one image (camera frame); mirrors ``noise.observe`` term by term."""
     dtype = p.dtype
     tiny = N._tiny(p)
@@ -490,6 +507,11 @@ def _one_image(params: N.NoiseModelParams, p, u, v, n, intensity, intr, fab_bias
     use_dots = params.dot_model > 0.5
     s_norm = N.dot_sigma(params, log_e, N.log_image_scale(p, intr.f_px), expo.peak) / intr.f_px
     sig_d = N.dot_position_sigma(s_norm, dot_gain)
+    # The bloom's common moves (scale and shift of the whole pattern), as
+    # noise.dot_level_position draws them.
+    common = N.dot_bloom_common_sigma(params, expo.peak, p[2], intr.f_px)
+    sig_d = jnp.sqrt(sig_d**2 + (dot_scale_gain * common[0]) ** 2 + (dot_shift_gain[:, 0] * common[1]) ** 2
+                     + (dot_shift_gain[:, 1] * common[2]) ** 2)
     p_fit_d = N.fit_probability_px(params, dot_rms * intr.f_px)
     # The noise may make the other IPPE branch the smaller-error one.
     s_rms = jnp.sqrt(jnp.mean(s_norm**2))
@@ -520,10 +542,16 @@ def image_moments(params: N.NoiseModelParams, batch: ImageBatch, use_shape: bool
         The :class:`Moments`.
     """
     one = functools.partial(_one_image, use_shape=use_shape)
-    out = jax.vmap(one, in_axes=(None,) + (0,) * 17)(
+    n_img = batch.p.shape[0]
+    # A hand-built batch may leave out the common-move gains (then 0: no such moves).
+    scale_gain = batch.dot_scale_gain if batch.dot_scale_gain is not None else jnp.zeros((n_img, 3), batch.p.dtype)
+    shift_gain = (batch.dot_shift_gain if batch.dot_shift_gain is not None
+                  else jnp.zeros((n_img, 3, 2), batch.p.dtype))
+    out = jax.vmap(one, in_axes=(None,) + (0,) * 19)(
         params, batch.p, batch.u, batch.v, batch.n, batch.intensity, batch.intr, batch.fab_bias,
         batch.fab_shape, batch.dot_position, batch.dot_gain, batch.dot_rms, batch.dot_alt, batch.dot_gap,
-        batch.dot_gap_gain, batch.shadow_scale, batch.dot_offset_gain, batch.dot_alt_offset_gain)
+        batch.dot_gap_gain, batch.shadow_scale, batch.dot_offset_gain, batch.dot_alt_offset_gain,
+        scale_gain, shift_gain)
     return Moments(*out)
 
 
@@ -846,6 +874,9 @@ def identifiable_parameters(df, min_events: int = 3, min_width_events: int = 10)
     reasons["outlier_scale"] = ("kept: a free scale chases the few worst images, and the spread "
                                 "criterion is a std that one huge outlier can double")
     reasons["dot_saturation_width"] = "kept: the onset is set by the saturation exposure"
+    for nm in BLOOM_COMMON_PARAMETERS:
+        reasons[nm] = ("kept: measured by validate.bloom_common_modes (few table images at the "
+                       "bloom onset)")
     return names, reasons
 
 
@@ -986,11 +1017,16 @@ def fit(batch: ImageBatch, start: N.NoiseModelParams | None = None, names: Seque
                              spread_names=names if with_spread else ())
 
 
+#: The bloom's common dot moves: measured on the fit ranges by
+#: ``validate.bloom_common_modes``, not fitted to the table (its fit images
+#: hardly sample the exposures where they start).
+BLOOM_COMMON_PARAMETERS = ("dot_bloom_common_radial_px", "dot_bloom_common_x_px", "dot_bloom_common_y_px",
+                           "dot_bloom_common_exposure")
 #: Parameters of the dot-level model only (``dot_model`` = 1).
 DOT_PARAMETERS = ("dot_sigma_px", "dot_sigma_exposure_exponent", "dot_sigma_scale_exponent",
                   "dot_saturated_sigma_px", "dot_saturation_exposure", "dot_plane_offset_m",
                   "dot_saturated_outlier_prob", "dot_saturated_column_ratio", "dot_outlier_exposure",
-                  "exposure_oversize")
+                  "exposure_oversize") + BLOOM_COMMON_PARAMETERS
 #: Parameters the dot-level fit adds that a target-level fit keeps (the
 #: heavy tail of partly hidden dots, which the target-level model never fitted).
 DOT_TAIL_PARAMETERS = ("outlier_prob",)

@@ -104,6 +104,22 @@ _FAB_FIT_STREAM = 0x66616231
 #: of the 651 fit images whose brightest dot's exposure is 0.85-0.95 none is a
 #: 5-sigma centroid outlier; of those at 0.95-1.0, 17 % are.
 DOT_OUTLIER_WIDTH = 0.02
+#: Logistic width in log exposure of the onset of the bloom's common dot
+#: moves (``dot_bloom_common_*``). choice: 0.005: in the renders they are 0
+#: at a brightest-dot exposure of 0.97 and full at 0.98
+#: (``validate.bloom_centroid_shifts``).
+DOT_BLOOM_COMMON_WIDTH = 0.005
+#: Brightest-dot exposure of the CCD model's second bloom level, where the
+#: common moves grow: 1.2 full wells over the 1.13 of a dot's brightest pixel
+#: to its model exposure (measured on every dot of both cameras, 12 mm lens
+#: at 10.5 in). choice: 1.065.
+DOT_BLOOM_SECOND_EXPOSURE = 1.065
+#: How much larger the common moves are from the second bloom level on. choice:
+#: 3.2, measured: with :func:`validate.bloom_common_modes` on the fit ranges
+#: (12 and 9 in, both lenses and cameras, 12 poses each, seed 1) the RMS
+#: moves at brightest-dot exposures 1.07-1.2 over those at 0.98-1.04 were 3.22
+#: (radial), 3.51 (x) and 3.15 (y).
+DOT_BLOOM_SECOND_GAIN = 3.2
 #: Bloom reach per full well of excess charge [px], and its stretch along the
 #: CCD columns: those of the camera model the renders go through.
 BLOOM_PX_PER_FULLWELL = float(CCDParams().bloom_px_per_fullwell)
@@ -129,6 +145,7 @@ PAIR_REACH_RADII = float(BLEED_GAP / (2.0 * DOT_RADIUS)
 _DOT_NOISE_STREAM = 0x646F7430
 _DOT_FIT_STREAM = 0x646F7431
 _DOT_OUTLIER_STREAM = 0x646F7432
+_DOT_COMMON_STREAM = 0x646F7433
 
 
 def _tiny(x) -> jnp.ndarray:
@@ -328,6 +345,30 @@ class NoiseModelParams:
             :data:`DOT_OUTLIER_WIDTH`). choice: 0.0.
         dot_outlier_exposure: Exposure of the brightest dot above which those
             outliers start. choice: 1.0.
+        dot_bloom_common_radial_px: RMS common radial move of the dots once
+            the brightest dot blooms [px]: a change of the pattern's image
+            scale, which the planar pose reads as range. The CCD's bloom
+            levels are discrete, and a level fills a whole ellipse at once
+            from a dot's brighter side, so dots lit alike move together
+            rather than independently, and independent centroid noise hardly
+            changes the scale. Weighted by :func:`dot_bloom_common_weight`.
+            choice: 0.0324 px, measured, not fitted:
+            :func:`validate.bloom_common_modes` over the renders at
+            brightest-dot exposures 0.98-1.04 on the fit ranges (12 and 9
+            in, both lenses and cameras, 12 poses each, seed 1, 480
+            images; 0.035 at the held-out 10.5 in). The rendered table
+            cannot pin it: few of its fit images are in that band.
+        dot_bloom_common_x_px: RMS common move of the dots along image x
+            once the brightest dot blooms [px] (a lateral error). choice:
+            0.0258 px, measured as ``dot_bloom_common_radial_px`` (0.026 at
+            10.5 in).
+        dot_bloom_common_y_px: The same along image y, the CCD columns,
+            where the bloom reaches farther. choice: 0.042 px, measured as
+            ``dot_bloom_common_radial_px`` (0.048 at 10.5 in).
+        dot_bloom_common_exposure: Brightest-dot exposure at which those
+            common moves start. choice: 0.977, where the renders' dots start
+            to move: a dot's brightest pixel is 1.13 times its model
+            exposure and the CCD model blooms from 1.1 full wells.
         exposure_oversize: Exposure of the brightest dot above which its
             bloom makes it too big for the pattern (the pipeline's dot-size
             test, ``PipelineParams.dot_size_range``, rejects a blob more than
@@ -405,6 +446,10 @@ class NoiseModelParams:
     dot_saturation_width: float = 0.1
     dot_saturated_column_ratio: float = 1.0
     dot_outlier_exposure: float = 1.0
+    dot_bloom_common_radial_px: float = 0.0324
+    dot_bloom_common_x_px: float = 0.0258
+    dot_bloom_common_y_px: float = 0.042
+    dot_bloom_common_exposure: float = 0.977
     exposure_oversize: float = 1.0e6
     bleed_reach_law: float = 0.0
 
@@ -1129,6 +1174,44 @@ def dot_saturation(params: NoiseModelParams, log_e):
     return jax.nn.sigmoid((log_e - jnp.log(params.dot_saturation_exposure)) / params.dot_saturation_width)
 
 
+def dot_bloom_common_weight(params: NoiseModelParams, log_e_peak):
+    """Weight of the bloom's common dot moves of an image (dot-level model).
+
+    Args:
+        params: Model parameters.
+        log_e_peak: log exposure of the brightest dot of the image (:func:`exposure_terms`).
+
+    Returns:
+        ``w1 + (DOT_BLOOM_SECOND_GAIN - 1) w2``: ``w1`` a logistic of width
+        :data:`DOT_BLOOM_COMMON_WIDTH` in log exposure about
+        ``dot_bloom_common_exposure`` (the CCD's first bloom level), ``w2``
+        the same about :data:`DOT_BLOOM_SECOND_EXPOSURE` (its second).
+    """
+    w1 = jax.nn.sigmoid((log_e_peak - jnp.log(params.dot_bloom_common_exposure)) / DOT_BLOOM_COMMON_WIDTH)
+    w2 = jax.nn.sigmoid((log_e_peak - math.log(DOT_BLOOM_SECOND_EXPOSURE)) / DOT_BLOOM_COMMON_WIDTH)
+    return w1 + (DOT_BLOOM_SECOND_GAIN - 1.0) * w2
+
+
+def dot_bloom_common_sigma(params: NoiseModelParams, log_e_peak, depth, f_px):
+    """The bloom's common dot moves of an image, in normalised image units.
+
+    Args:
+        params: Model parameters.
+        log_e_peak: log exposure of its brightest dot.
+        depth: Target depth along the optical axis [m].
+        f_px: Focal length [px].
+
+    Returns:
+        (..., 3): the std of the pattern's relative scale change (the
+        radial move over the dots' RMS image radius) and of its common
+        shift along image x and y (normalised: px / f).
+    """
+    w = dot_bloom_common_weight(params, log_e_peak)
+    radius_px = TARGET_EXTENT * f_px / jnp.maximum(jnp.abs(depth), _tiny(jnp.asarray(depth)))
+    return jnp.stack([w * params.dot_bloom_common_radial_px / radius_px,
+                      w * params.dot_bloom_common_x_px / f_px, w * params.dot_bloom_common_y_px / f_px], axis=-1)
+
+
 def dot_outlier_probability(params: NoiseModelParams, log_e):
     """Probability that an image's centroids are outliers (dot-level model).
 
@@ -1226,8 +1309,18 @@ def dot_level_position(params: NoiseModelParams, key, centre_c, u_c, v_c, dot_of
     # partly hidden).
     p_out = dot_outlier_probability(params, log_e_peak)
     outlier = jax.random.uniform(jax.random.fold_in(key, _DOT_OUTLIER_STREAM), dtype=dtype) < p_out
-    position, rms = planar_pose(img + jnp.where(outlier, params.outlier_scale, 1.0) * sig * eps)
-    sigma = dot_position_sigma(sig, dot_pose_sensitivity(img))
+    # The bloom moves the dots together: a scale change about their centre and
+    # a common shift (an outlier scales them with the rest of its noise).
+    common = dot_bloom_common_sigma(params, log_e_peak, centre_c[2], f_px)
+    eps_c = jax.random.normal(jax.random.fold_in(key, _DOT_COMMON_STREAM), (3,), dtype) * common
+    centre = jnp.mean(img, axis=0)
+    moved = eps_c[0] * (img - centre) + eps_c[1:]
+    position, rms = planar_pose(img + jnp.where(outlier, params.outlier_scale, 1.0) * (sig * eps + moved))
+    # Their std: a common shift moves the position by depth times it, a scale
+    # change the range by the depth times it (small-angle, for the report).
+    depth = jnp.abs(centre_c[2])
+    sigma = jnp.sqrt(dot_position_sigma(sig, dot_pose_sensitivity(img)) ** 2
+                     + (depth * jnp.stack([common[1], common[2], common[0]])) ** 2)
     p_fit = fit_probability_px(params, rms * f_px)
     fit_ok = jax.random.uniform(jax.random.fold_in(key, _DOT_FIT_STREAM), dtype=dtype) < p_fit
     return position, sigma, fit_ok
