@@ -151,10 +151,19 @@ class Cell:
 #: failure in 74 %), so a failed check points at the model. The price is
 #: render time: the 120-pose grid took 2011 s on two workers, the 360 more
 #: poses per held-out cell another 57 min (other jobs sharing the two cores).
+#: ``fit_fixed_levels``: more fixed levels on the fit ranges only, appended
+#: after the other cells (so the draws of those keep their cell indices).
+#: choice for the full grid: 0.8, 1.2 and 1.45, where the fit ranges' images
+#: bleed part of the time (the closest pair's model exposure near 1.1-1.4),
+#: so that the fit sees each lens's and camera's bleeding transition: with
+#: the levels 0.25, 1 and 2 alone, the fit ranges hold no transition of the
+#: 6 mm lens's right camera, and the held-out one at 10.5 in (fixed 1.0)
+#: was missed by 0.12.
 GRIDS = {
     "full": {"ranges": (12.0, 10.5, 9.0, 7.5, 5.75), "held_out": (10.5, 7.5),
              "fixed_levels": (0.25, 1.0, 2.0), "fab_levels": ((0.0, 0.0), (0.03, 0.0), (0.01, 0.03)),
-             "lenses": ("12mm", "6mm"), "images": 72, "held_out_images": 480},
+             "lenses": ("12mm", "6mm"), "images": 72, "held_out_images": 480,
+             "fit_fixed_levels": (0.8, 1.2, 1.45)},
     "quick": {"ranges": (12.0, 9.5, 7.0, 5.75), "held_out": (9.5,), "fixed_levels": (1.0,),
               "fab_levels": ((0.03, 0.0),), "lenses": ("12mm",), "images": 5},
     "tiny": {"ranges": (12.0, 9.0, 7.0), "held_out": (9.0,), "fixed_levels": (),
@@ -169,7 +178,9 @@ def build_grid(preset: str = "full") -> list[Cell]:
     lighting block (fixed levels and the variable schedule, baseline
     fabrication) and the fabrication block (variable light, each fabrication
     level). Every cell is crossed with the ranges and lenses; ranges in
-    ``held_out`` form the held-out part.
+    ``held_out`` form the held-out part. Then, on the fit ranges only, the
+    lighting block's extra levels ``fit_fixed_levels`` (after all other
+    cells, so that those keep their indices and draws).
 
     Args:
         preset: ``"full"``, ``"quick"`` or ``"tiny"``.
@@ -187,6 +198,11 @@ def build_grid(preset: str = "full") -> list[Cell]:
                 cells.append(Cell(r, mode, lv, *BASELINE_FAB, lens, split))
             for dot, mask in g["fab_levels"]:
                 cells.append(Cell(r, "variable", 1.0, dot, mask, lens, split))
+    for lens in g["lenses"]:
+        for r in g["ranges"]:
+            if r not in g["held_out"]:
+                for lv in g.get("fit_fixed_levels", ()):
+                    cells.append(Cell(r, "fixed", lv, *BASELINE_FAB, lens, "fit"))
     return cells
 
 

@@ -386,7 +386,7 @@ def test_shipped_calibration_is_reproduced_from_the_shipped_images(tmp_path):
 
     Every fitted parameter within 1 % (relative, or 1e-4 absolute near 0;
     seen: identical), and the held-out acceptance the README states, with one
-    check of slack per criterion (seen: detection 55/56, spread 45/44/44,
+    check of slack per criterion (seen: detection 56/56, spread 45/45/45,
     bias 45/45/45, on 480 poses per held-out cell).
     """
     from pathlib import Path
@@ -400,9 +400,9 @@ def test_shipped_calibration_is_reproduced_from_the_shipped_images(tmp_path):
         got, want = float(getattr(res["params"], name)), float(getattr(shipped, name))
         assert abs(got - want) <= max(0.01 * abs(want), 1e-4), (name, got, want)
     acc = res["acceptance"]
-    assert acc["detection"][0] >= 54 and acc["detection"][1] == 56, acc
+    assert acc["detection"][0] >= 55 and acc["detection"][1] == 56, acc
     for ax in "xyz":
-        assert acc[f"spread {ax}"][0] >= 43 and acc[f"bias {ax}"][0] >= 44, acc
+        assert acc[f"spread {ax}"][0] >= 44 and acc[f"bias {ax}"][0] >= 44, acc
 
 
 def test_spread_and_bias_are_judged_from_min_poses():
@@ -493,3 +493,26 @@ def test_outlier_onset_table_shows_where_the_outliers_start():
         V.outlier_onset_table(table, truth, z_limit=0.0)
     with pytest.raises(ValueError, match="bins"):
         V.outlier_onset_table(table, truth, bins=(1.0,))
+
+
+def test_full_grid_appends_the_fit_only_levels_after_the_other_cells():
+    """The fit-only fixed levels come after every other cell (so the shipped table's draws, keyed by
+    cell index, are those of the grid without them), only on fit ranges, one cell per lens, fit
+    range and level; the held-out part is the same as without them."""
+    from asal_batch import validate as V
+
+    grid = V.build_grid("full")
+    g = V.GRIDS["full"]
+    extra_levels = g["fit_fixed_levels"]
+    fit_ranges = [r for r in g["ranges"] if r not in g["held_out"]]
+    n_extra = len(g["lenses"]) * len(fit_ranges) * len(extra_levels)
+    base, extra = grid[:-n_extra], grid[-n_extra:]
+    assert all(c.split == "fit" and c.lighting == "fixed" and c.level in extra_levels for c in extra)
+    assert all(c.range_in in fit_ranges for c in extra)
+    assert not any(c.lighting == "fixed" and c.level in extra_levels for c in base)
+    assert len({c.name for c in grid}) == len(grid)
+    V.GRIDS["plain_check"] = {k: v for k, v in g.items() if k != "fit_fixed_levels"}
+    try:
+        assert [c.name for c in V.build_grid("plain_check")] == [c.name for c in base]
+    finally:
+        del V.GRIDS["plain_check"]

@@ -350,3 +350,28 @@ def test_bloom_common_moves_are_drawn_as_the_moments_say():
     assert np.all(sd["on"] > 5.0 * sd["off"]), sd
     w = N.dot_bloom_common_weight(on, jnp.log(jnp.asarray([0.95, 1.02, 1.15])))
     np.testing.assert_allclose(np.asarray(w), [0.0, 1.0, N.DOT_BLOOM_SECOND_GAIN], atol=0.01)
+
+
+def test_blur_margin_raises_the_bleed_threshold_of_small_dot_images():
+    """bloom_threshold_factor with the blur margin (``bleed_blur_px``): 1 at the reference scale
+    for any margin, the plain reach law at margin 0, and for dots imaged at half the reference
+    size (the 6 mm lens) a threshold higher than the plain law by the closed form
+    ``(1 + lam/2 + b/B) (1 + lam) / ((1 + lam + b/B) (1 + lam/2))``."""
+    lam = N.PAIR_REACH_RADII * N.DOT_RADIUS * N.SIZE_REF / N.BLOOM_PX_PER_FULLWELL
+    half = jnp.log(0.5)
+    for b in (0.0, 4.0):
+        assert abs(float(N.bloom_threshold_factor(jnp.zeros(()), N.PAIR_REACH_RADII, b)) - 1.0) < 1e-6
+    plain = float(N.bloom_threshold_factor(half, N.PAIR_REACH_RADII))
+    assert abs(plain - (1.0 + lam / 2) / (1.0 + lam)) < 1e-6
+    bb = 4.0 / N.BLOOM_PX_PER_FULLWELL
+    blurred = float(N.bloom_threshold_factor(half, N.PAIR_REACH_RADII, 4.0))
+    assert blurred > plain
+    assert abs(blurred / plain - (1 + lam / 2 + bb) * (1 + lam) / ((1 + lam + bb) * (1 + lam / 2))) < 1e-6
+    # The bleeding probability follows: at the plain law's threshold (p = 0.5) a half-size image
+    # bleeds with the logistic of the threshold's log shift.
+    params = N.NoiseModelParams(bleed_reach_law=1.0, exposure_bleed=1.3, exposure_bleed_width=0.02)
+    log_e = jnp.log(1.3 * plain)
+    _, p_plain = N.detection_probabilities(params, log_e, half, log_e, jnp.log(0.5))
+    _, p_blur = N.detection_probabilities(params.replace(bleed_blur_px=4.0), log_e, half, log_e, jnp.log(0.5))
+    want = 1.0 / (1.0 + math.exp(math.log(blurred / plain) / 0.02))
+    assert abs(float(p_plain) - 0.5) < 1e-3 and abs(float(p_blur) - want) < 1e-3 and want < 0.4, (p_plain, p_blur)

@@ -154,6 +154,7 @@ TRANSFORMS = {
     "exposure_oversize": "log",
     "exposure_bleed_width": "width",
     "exposure_bleed_size_exponent": "real",
+    "bleed_blur_px": "log",
     "beam_exponent": "log",
     "dot_sigma_px": "log",
     "dot_sigma_exposure_exponent": "real",
@@ -175,6 +176,7 @@ TRANSFORMS = {
 #: of the size the renders show.
 FIT_START = {
     "dot_saturated_sigma_px": 0.05,
+    "bleed_blur_px": 2.0,
     "fab_scale_gain": 1.0,  # depth from apparent size: the scale error is a range error
     "fab_aniso_gain": 0.3,
     "fab_fit_limit_px": 3.0,
@@ -1026,7 +1028,7 @@ BLOOM_COMMON_PARAMETERS = ("dot_bloom_common_radial_px", "dot_bloom_common_x_px"
 DOT_PARAMETERS = ("dot_sigma_px", "dot_sigma_exposure_exponent", "dot_sigma_scale_exponent",
                   "dot_saturated_sigma_px", "dot_saturation_exposure", "dot_plane_offset_m",
                   "dot_saturated_outlier_prob", "dot_saturated_column_ratio", "dot_outlier_exposure",
-                  "exposure_oversize") + BLOOM_COMMON_PARAMETERS
+                  "exposure_oversize", "bleed_blur_px") + BLOOM_COMMON_PARAMETERS
 #: Parameters the dot-level fit adds that a target-level fit keeps (the
 #: heavy tail of partly hidden dots, which the target-level model never fitted).
 DOT_TAIL_PARAMETERS = ("outlier_prob",)
@@ -1104,8 +1106,15 @@ def calibrate(table, out_json: str | os.PathLike | None = None, start: N.NoiseMo
         start = start.replace(dot_model=1.0, exposure_model=1.0, bleed_reach_law=1.0)
         reasons["exposure_model"] = "set: each dot lit by the housing lamps and the room light"
         reasons["bleed_reach_law"] = "set: the bleeding threshold follows the bloom's reach"
+        # The reach law's blur margin takes the exponent's place: it is
+        # identified by the same bled images spanning the image scales.
+        if "exposure_bleed_size_exponent" in names:
+            names = [nm for nm in names if nm != "exposure_bleed_size_exponent"] + ["bleed_blur_px"]
+            reasons["bleed_blur_px"] = ("fitted (the blur margin of the bloom-reach law): "
+                                        + reasons["exposure_bleed_size_exponent"])
+        else:
+            reasons["bleed_blur_px"] = "kept: " + reasons["exposure_bleed_size_exponent"]
         reasons["exposure_bleed_size_exponent"] = "kept: not used by the bloom-reach law"
-        names = [nm for nm in names if nm != "exposure_bleed_size_exponent"]
         reasons["beam_exponent"] = "kept: not used by the housing-light exposure"
         names = [nm for nm in names if nm != "beam_exponent"]
         if float(start.fab_fit_limit_px) >= 1e3:

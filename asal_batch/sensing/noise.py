@@ -393,6 +393,16 @@ class NoiseModelParams:
             sets 1 (in leave-one-range-out cross-validation on the renders
             it predicted the left-out detections better than the fitted
             power law).
+        bleed_blur_px: The blur margin of the bloom-reach law [px]: the
+            bloom spreads from a dot's over-full core, which lies inside its
+            blurred edge, so a failure needs ``reach_radii * r +
+            bleed_blur_px`` pixels of reach (:func:`bloom_threshold_factor`).
+            A margin fixed in pixels weighs more for dots imaged small: the
+            6 mm lens's dots, half the 12 mm's size, bleed at a higher
+            exposure than the reach alone says. Used with
+            ``bleed_reach_law`` = 1 by both bleeding thresholds. choice: 0.0
+            (the law as before); the calibrated file has the value fitted on
+            the renders.
         exposure_model: Which exposure the lighting terms use. 0: one
             exposure per target, ``intensity * (r_ref / r)^2 *
             cos(theta_off)^beam_exponent`` at its centre
@@ -452,6 +462,7 @@ class NoiseModelParams:
     dot_bloom_common_exposure: float = 0.977
     exposure_oversize: float = 1.0e6
     bleed_reach_law: float = 0.0
+    bleed_blur_px: float = 0.0
 
     # -- immutable update and (de)serialisation -------------------------------
     def replace(self, **changes: Any) -> "NoiseModelParams":
@@ -816,9 +827,9 @@ def detection_probabilities(params: NoiseModelParams, log_e, log_size=None, log_
         size = size_over = 0.0
     else:
         power = params.exposure_bleed_size_exponent * log_size
-        reach = jnp.log(bloom_threshold_factor(log_size, PAIR_REACH_RADII))
+        reach = jnp.log(bloom_threshold_factor(log_size, PAIR_REACH_RADII, params.bleed_blur_px))
         size = jnp.where(params.bleed_reach_law > 0.5, reach, power)
-        size_over = jnp.log(bloom_threshold_factor(log_size, OVERSIZE_REACH_RADII))
+        size_over = jnp.log(bloom_threshold_factor(log_size, OVERSIZE_REACH_RADII, params.bleed_blur_px))
     log_e_bleed = log_e if log_e_bleed is None else log_e_bleed
     log_e_peak = log_e_bleed if log_e_peak is None else log_e_peak
     p_pair = jax.nn.sigmoid((log_e_bleed - jnp.log(params.exposure_bleed) - size) / params.exposure_bleed_width)
@@ -828,7 +839,7 @@ def detection_probabilities(params: NoiseModelParams, log_e, log_size=None, log_
     return p_lit, p_bleed
 
 
-def bloom_threshold_factor(log_size, reach_radii: float):
+def bloom_threshold_factor(log_size, reach_radii: float, blur_px=0.0):
     """How a bloom threshold scales with the image scale (1 at the reference scale).
 
     A saturated pixel's bloom reaches ``BLOOM_PX_PER_FULLWELL`` pixels per
@@ -838,18 +849,25 @@ def bloom_threshold_factor(log_size, reach_radii: float):
     exposure goes as ``1 + reach_radii * r / BLOOM_PX_PER_FULLWELL``, here
     normalised to 1 at the reference scale (``r`` = ``DOT_RADIUS *
     SIZE_REF``, the 12 mm lens at the VAP). Dots imaged larger need more
-    exposure, by less than in proportion.
+    exposure, by less than in proportion. With a blur margin ``b`` the reach
+    needed is ``reach_radii * r + b`` pixels (the bloom starts from the
+    dot's over-full core, inside its blurred edge), and the factor is
+    ``(1 + lam s / s_ref + b / B) / (1 + lam + b / B)``, ``B`` =
+    ``BLOOM_PX_PER_FULLWELL``.
 
     Args:
         log_size: ``log(s / s_ref)`` (:func:`log_image_scale`), any shape.
         reach_radii: The reach the failure needs, in dot radii
             (:data:`PAIR_REACH_RADII`, :data:`OVERSIZE_REACH_RADII`).
+        blur_px: The blur margin ``b`` [px]
+            (:attr:`NoiseModelParams.bleed_blur_px`); 0: none.
 
     Returns:
         The factor, shape of ``log_size``.
     """
     lam = reach_radii * DOT_RADIUS * SIZE_REF / BLOOM_PX_PER_FULLWELL
-    return (1.0 + lam * jnp.exp(log_size)) / (1.0 + lam)
+    b = blur_px / BLOOM_PX_PER_FULLWELL
+    return (1.0 + lam * jnp.exp(log_size) + b) / (1.0 + lam + b)
 
 
 def log_image_scale(p_cam, f_px):
