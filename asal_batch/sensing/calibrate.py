@@ -1108,12 +1108,12 @@ def calibrate(table, out_json: str | os.PathLike | None = None, start: N.NoiseMo
         reasons["bleed_reach_law"] = "set: the bleeding threshold follows the bloom's reach"
         # The reach law's blur margin takes the exponent's place: it is
         # identified by the same bled images spanning the image scales.
+        why = reasons.get("exposure_bleed_size_exponent", "no bled images")
         if "exposure_bleed_size_exponent" in names:
             names = [nm for nm in names if nm != "exposure_bleed_size_exponent"] + ["bleed_blur_px"]
-            reasons["bleed_blur_px"] = ("fitted (the blur margin of the bloom-reach law): "
-                                        + reasons["exposure_bleed_size_exponent"])
+            reasons["bleed_blur_px"] = "fitted (the blur margin of the bloom-reach law): " + why
         else:
-            reasons["bleed_blur_px"] = "kept: " + reasons["exposure_bleed_size_exponent"]
+            reasons["bleed_blur_px"] = "kept: " + why
         reasons["exposure_bleed_size_exponent"] = "kept: not used by the bloom-reach law"
         reasons["beam_exponent"] = "kept: not used by the housing-light exposure"
         names = [nm for nm in names if nm != "beam_exponent"]
