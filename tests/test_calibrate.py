@@ -516,3 +516,14 @@ def test_full_grid_appends_the_fit_only_levels_after_the_other_cells():
         assert [c.name for c in V.build_grid("plain_check")] == [c.name for c in base]
     finally:
         del V.GRIDS["plain_check"]
+
+
+def test_blur_margin_fit_is_bounded_by_one_full_well_of_bloom():
+    """The blur margin's free parameter maps every real to (0, BLEED_BLUR_MAX_PX) and round-trips a value."""
+    from asal_batch.sensing import calibrate as K
+
+    for x in (-50.0, 0.0, 50.0):
+        v = float(K._from_free("bleed_blur_px", jnp.asarray(x)))
+        assert 0.0 <= v <= K.BLEED_BLUR_MAX_PX, (x, v)
+    assert abs(float(K._from_free("bleed_blur_px", jnp.asarray(K._to_free("bleed_blur_px", 4.18)))) - 4.18) < 1e-4
+    assert K.BLEED_BLUR_MAX_PX == N.BLOOM_PX_PER_FULLWELL

@@ -154,7 +154,7 @@ TRANSFORMS = {
     "exposure_oversize": "log",
     "exposure_bleed_width": "width",
     "exposure_bleed_size_exponent": "real",
-    "bleed_blur_px": "log",
+    "bleed_blur_px": "blur",
     "beam_exponent": "log",
     "dot_sigma_px": "log",
     "dot_sigma_exposure_exponent": "real",
@@ -885,10 +885,22 @@ def identifiable_parameters(df, min_events: int = 3, min_width_events: int = 10)
 # ---------------------------------------------------------------------------
 # The fit
 # ---------------------------------------------------------------------------
+#: Largest blur margin of the bloom-reach law a fit may reach [px]
+#: (``NoiseModelParams.bleed_blur_px``, a logistic transform). choice: the
+#: bloom of one full well of excess charge (``BLOOM_PX_PER_FULLWELL``, 20 px):
+#: a blurred edge wider than that is not a blur. On a table with one lens and
+#: few bled images the margin is barely identified, and unbounded it ran to
+#: 1749 px (``asal-batch validate --quick``), a law with no size dependence.
+BLEED_BLUR_MAX_PX = float(N.BLOOM_PX_PER_FULLWELL)
+
+
 def _to_free(name: str, value: float) -> float:
     kind = TRANSFORMS[name]
     if kind == "log":
         return math.log(value)
+    if kind == "blur":
+        q = min(max(value / BLEED_BLUR_MAX_PX, 1e-6), 1.0 - 1e-6)
+        return math.log(q / (1.0 - q))
     if kind == "width":
         floor = width_floor(name)
         return math.log(max(value - floor, 0.5 * floor))
@@ -903,6 +915,8 @@ def _from_free(name: str, x):
     kind = TRANSFORMS[name]
     if kind == "log":
         return jnp.exp(x)
+    if kind == "blur":
+        return BLEED_BLUR_MAX_PX * jax.nn.sigmoid(x)
     if kind == "width":
         return width_floor(name) + jnp.exp(x)
     if kind == "logit":
@@ -917,7 +931,7 @@ def start_params(start: N.NoiseModelParams, names: Sequence[str]) -> N.NoiseMode
     changes = {}
     for nm in names:
         val = float(getattr(start, nm))
-        off = (TRANSFORMS[nm] in ("log", "logit", "width") and val <= 0.0) or (nm == "fab_fit_limit_px" and val >= 1e3)
+        off = (TRANSFORMS[nm] in ("log", "logit", "width", "blur") and val <= 0.0) or (nm == "fab_fit_limit_px" and val >= 1e3)
         if off and nm in FIT_START:
             changes[nm] = FIT_START[nm]
         if nm == "exposure_oversize" and val >= 1e3:

@@ -400,9 +400,10 @@ class NoiseModelParams:
             A margin fixed in pixels weighs more for dots imaged small: the
             6 mm lens's dots, half the 12 mm's size, bleed at a higher
             exposure than the reach alone says. Used with
-            ``bleed_reach_law`` = 1 by both bleeding thresholds. choice: 0.0
-            (the law as before); the calibrated file has the value fitted on
-            the renders.
+            ``bleed_reach_law`` = 1 by both bleeding thresholds; a fit keeps
+            it below ``calibrate.BLEED_BLUR_MAX_PX``. choice: 0.0 (the law as
+            before); the calibrated file has the value fitted on the renders
+            (4.18 px).
         exposure_model: Which exposure the lighting terms use. 0: one
             exposure per target, ``intensity * (r_ref / r)^2 *
             cos(theta_off)^beam_exponent`` at its centre
