@@ -1183,21 +1183,8 @@ def bloom_common_modes(shifts) -> dict[str, float]:
     Raises:
         ValueError: If no image falls in the first band.
     """
-    keys = [k for k in ("lens", "range_in") if k in shifts.columns]
-    parts = []
-    for key, g in (shifts.groupby(keys, sort=True) if keys else [((), shifts)]):
-        sc = bloom_scale_changes(g)
-        pos = g[["side", "exposure", "pose", "x_px", "y_px"]]
-        radius = pos.groupby(["side", "exposure", "pose"]).apply(
-            lambda d: float(np.sqrt(np.mean(np.sum((d[["x_px", "y_px"]].to_numpy(float)
-                                                     - d[["x_px", "y_px"]].to_numpy(float).mean(axis=0)) ** 2,
-                                                    axis=1)))), include_groups=False)
-        sc = sc.join(radius.rename("radius_px"), on=["side", "exposure", "pose"])
-        sc["radial_px"] = sc["scale"] * sc["radius_px"]
-        parts.append(sc)
-    import pandas as pd
-
-    sc = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=["exposure"])
+    sc = bloom_scale_changes(shifts)
+    sc["radial_px"] = sc["scale"] * sc["radius_px"]
 
     def rms(band):
         b = sc[(sc["exposure"] >= band[0]) & (sc["exposure"] < band[1])]
@@ -1227,11 +1214,13 @@ def bloom_scale_changes(shifts):
         shifts: :func:`bloom_centroid_shifts` output.
 
     Returns:
-        DataFrame, one row per (side, exposure, pose) whose five dots were all
+        DataFrame, one row per image (side, exposure, pose, and lens and
+        range where ``shifts`` has those columns) whose five dots were all
         matched: ``scale`` (the least-squares common scale change of the
         dots' moves about their mean position, ``sum(d . r) / sum(r . r)``,
-        ``r`` a dot's position less the dots' mean), ``dx_px`` and ``dy_px``
-        (the mean move) and ``rms_px`` (the RMS move).
+        ``r`` a dot's position less the dots' mean), ``radius_px`` (the RMS
+        of ``r``), ``dx_px`` and ``dy_px`` (the mean move) and ``rms_px``
+        (the RMS move).
 
     Raises:
         ValueError: If ``shifts`` lacks the dots' positions (``x_px``, ``y_px``).
@@ -1243,17 +1232,20 @@ def bloom_scale_changes(shifts):
     if missing:
         raise ValueError(f"shifts lacks columns {missing} (from bloom_centroid_shifts)")
     n_dots = len(C.TARGET_DOTS_IN)
+    keys = [k for k in ("lens", "range_in") if k in shifts.columns] + ["side", "exposure", "pose"]
     rows = []
-    for (side, e, k), g in shifts.groupby(["side", "exposure", "pose"], sort=True):
+    for key, g in shifts.groupby(keys, sort=True):
         if len(g) != n_dots:
             continue  # a dot unmatched: its move is unknown
         pos = g[["x_px", "y_px"]].to_numpy(float)
         mv = g[["dx_px", "dy_px"]].to_numpy(float)
         r = pos - pos.mean(axis=0)
-        rows.append({"side": side, "exposure": e, "pose": k, "scale": float(np.sum(mv * r) / np.sum(r * r)),
-                     "dx_px": float(mv[:, 0].mean()), "dy_px": float(mv[:, 1].mean()),
-                     "rms_px": float(np.sqrt(np.mean(np.sum(mv * mv, axis=1))))})
-    return pd.DataFrame(rows, columns=["side", "exposure", "pose", "scale", "dx_px", "dy_px", "rms_px"])
+        rows.append(dict(zip(keys, key)) | {
+            "scale": float(np.sum(mv * r) / np.sum(r * r)),
+            "radius_px": float(np.sqrt(np.mean(np.sum(r * r, axis=1)))),
+            "dx_px": float(mv[:, 0].mean()), "dy_px": float(mv[:, 1].mean()),
+            "rms_px": float(np.sqrt(np.mean(np.sum(mv * mv, axis=1))))})
+    return pd.DataFrame(rows, columns=keys + ["scale", "radius_px", "dx_px", "dy_px", "rms_px"])
 
 
 def _outliers_md(table) -> str:

@@ -107,7 +107,8 @@ def test_moments_match_the_sensor():
                          dot_alt=tgt.centre[None], dot_gap=jnp.ones(1), dot_gap_gain=jnp.zeros(1),
                          shadow_scale=jnp.zeros(1),
                          detected=jnp.ones(1), err=jnp.zeros((1, 3)),
-                         dot_offset_gain=jnp.zeros((1, 3)), dot_alt_offset_gain=jnp.zeros((1, 3)))
+                         dot_offset_gain=jnp.zeros((1, 3)), dot_alt_offset_gain=jnp.zeros((1, 3)),
+                         dot_scale_gain=jnp.zeros((1, 3)), dot_shift_gain=jnp.zeros((1, 3, 2)))
     mo = K.image_moments(params, batch)
     sd = np.asarray(mo.sigma[0])
     # Sampling: 4000 draws give the mean to sd/63 and the std to ~1.1 %; 5 sigma / 5 %.

@@ -269,8 +269,8 @@ class ImageBatch(NamedTuple):
     err: jnp.ndarray
     dot_offset_gain: jnp.ndarray
     dot_alt_offset_gain: jnp.ndarray
-    dot_scale_gain: jnp.ndarray | None = None
-    dot_shift_gain: jnp.ndarray | None = None
+    dot_scale_gain: jnp.ndarray
+    dot_shift_gain: jnp.ndarray
 
 
 class Moments(NamedTuple):
@@ -445,14 +445,10 @@ def _dot_geometry(p, u, v, dots, mask):
 
         (ta, ea, tb, eb), (da, _, db, _) = jax.jvp(branches, (jnp.zeros((), p.dtype),), (jnp.ones((), p.dtype),))
         first = ea <= eb
-        # The kept branch's position by each dot's image point: the centroid
-        # noise's sensitivity, and the derivatives by a common shift and by a
-        # scale change about the points' mean (the bloom's common moves).
-        jac = jax.jacfwd(lambda q: N.planar_pose(q)[0])(img)  # (3, n_dots, 2)
-        scale_gain = jnp.einsum("kja,ja->k", jac, img - jnp.mean(img, axis=0))
-        return (jnp.where(first, ta, tb), jnp.sqrt(jnp.sum(jac * jac, axis=1)), jnp.minimum(ea, eb),
+        sensitivity, scale_gain, shift_gain = N.dot_pose_gains(img)
+        return (jnp.where(first, ta, tb), sensitivity, jnp.minimum(ea, eb),
                 jnp.where(first, tb, ta), jnp.abs(ea - eb), jnp.sqrt(jnp.sum(grad * grad)),
-                jnp.where(first, da, db), jnp.where(first, db, da), scale_gain, jnp.sum(jac, axis=1))
+                jnp.where(first, da, db), jnp.where(first, db, da), scale_gain, shift_gain)
 
     return jax.vmap(one)(p, u, v, dots, mask)
 
@@ -544,16 +540,11 @@ def image_moments(params: N.NoiseModelParams, batch: ImageBatch, use_shape: bool
         The :class:`Moments`.
     """
     one = functools.partial(_one_image, use_shape=use_shape)
-    n_img = batch.p.shape[0]
-    # A hand-built batch may leave out the common-move gains (then 0: no such moves).
-    scale_gain = batch.dot_scale_gain if batch.dot_scale_gain is not None else jnp.zeros((n_img, 3), batch.p.dtype)
-    shift_gain = (batch.dot_shift_gain if batch.dot_shift_gain is not None
-                  else jnp.zeros((n_img, 3, 2), batch.p.dtype))
     out = jax.vmap(one, in_axes=(None,) + (0,) * 19)(
         params, batch.p, batch.u, batch.v, batch.n, batch.intensity, batch.intr, batch.fab_bias,
         batch.fab_shape, batch.dot_position, batch.dot_gain, batch.dot_rms, batch.dot_alt, batch.dot_gap,
         batch.dot_gap_gain, batch.shadow_scale, batch.dot_offset_gain, batch.dot_alt_offset_gain,
-        scale_gain, shift_gain)
+        batch.dot_scale_gain, batch.dot_shift_gain)
     return Moments(*out)
 
 

@@ -1278,8 +1278,29 @@ def dot_pose_sensitivity(img):
         noise ``s_a`` (normalised, i.e. ``dot_sigma / f``) the position's std
         per camera axis is ``sqrt(sum_a (s_a g_ka)^2)`` (:func:`dot_position_sigma`).
     """
-    jac = jax.jacfwd(lambda q: planar_pose(q)[0])(jnp.asarray(img))
-    return jnp.sqrt(jnp.sum(jac * jac, axis=1))
+    return dot_pose_gains(img)[0]
+
+
+def dot_pose_gains(img):
+    """The planar pose's position by its image points, reduced to the model's gains.
+
+    One Jacobian of the kept IPPE branch's position (3, n_dots, 2) gives all
+    three.
+
+    Args:
+        img: (n_dots, 2) normalised image points (:func:`dot_image_points`).
+
+    Returns:
+        ``(sensitivity, scale_gain, shift_gain)``: :func:`dot_pose_sensitivity`
+        (3, 2); the derivative by a relative scale change of the points
+        about their mean (3,) [m]; and by a common shift of the points along
+        image x and y (3, 2) [m per normalised unit] (the bloom's common
+        moves, :func:`dot_bloom_common_sigma`).
+    """
+    img = jnp.asarray(img)
+    jac = jax.jacfwd(lambda q: planar_pose(q)[0])(img)
+    scale_gain = jnp.einsum("kja,ja->k", jac, img - jnp.mean(img, axis=0))
+    return jnp.sqrt(jnp.sum(jac * jac, axis=1)), scale_gain, jnp.sum(jac, axis=1)
 
 
 def dot_position_sigma(sig_norm, gain):
