@@ -85,7 +85,7 @@ def scenario_summary(plan) -> str:
 
 #: Modules searched, in order, for ``render_vap_view(plan, install_number, out_path,
 #: lens="12mm") -> dict``: it was planned for ``scene`` and lives in ``render``.
-RENDER_MODULES = ("asal_batch.render", "asal_batch.scene")
+RENDER_MODULES = ("asal_batch.vision.render", "asal_batch.vision.scene")
 
 
 def find_renderer() -> Callable[..., dict]:
@@ -575,8 +575,8 @@ def _lazy(module: str, add: str, run: str) -> tuple[Callable, Callable]:
     return add_arguments, run_command
 
 
-_REPLAY = _lazy("asal_batch.replay", "add_replay_arguments", "run_replay")
-_VALIDATE = _lazy("asal_batch.validate", "add_validate_arguments", "run_validate")
+_REPLAY = _lazy("asal_batch.vision.replay", "add_replay_arguments", "run_replay")
+_VALIDATE = _lazy("asal_batch.vision.validation.validate", "add_validate_arguments", "run_validate")
 _REPORT = _lazy("asal_batch.study.report", "add_report_arguments", "run_report")
 
 

@@ -110,6 +110,20 @@ CCD_WIDTH_MM = 8.8
 CCD_HEIGHT_MM = 6.6
 IMAGE_WIDTH_PX = 640
 IMAGE_HEIGHT_PX = 480
+#: Blooming of the CCD model the rendered frames go through (and that the
+#: statistical model's bleeding law is derived from). choice: 20 px of bloom
+#: reach per full well of excess charge, set from §7: with the CCD gain the
+#: fixed 12-in light level leaves the dots unsaturated at 12 in, grows them by
+#: a few pixels at 8-9 in and by ~20 px at 5.75 in, where the gap between the
+#: key dot and its corner dot closes. The reach is 1.5 times longer along the
+#: CCD columns (image y): charge flows along the vertical transfer channel more
+#: easily than over the channel stops.
+CCD_BLOOM_PX_PER_FULLWELL = 20.0
+CCD_BLOOM_COLUMN_STRETCH = 1.5
+#: Allowed ratio of a dot's equivalent diameter to the one the pattern's size
+#: predicts, in the pose pipeline's dot test. choice: (0.5, 2.5); perspective
+#: and thresholding shrink a dot, blooming grows it.
+PIPELINE_DOT_SIZE_RANGE = (0.5, 2.5)
 #: Lights per camera housing (paper §1.2).
 LIGHTS_PER_HOUSING = 5
 #: Radius of the ring of lights around the lens [in]. choice.

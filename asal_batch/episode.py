@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from asal_batch import constants as C
-from asal_batch.sensing.noise import fabrication_terms
+from asal_batch.sensing import fabrication_terms
 from asal_batch.truss.deflection import pivot_compliance
 from asal_batch.truss.script import AssemblyPlan, Scenario
 
@@ -78,7 +78,7 @@ class EpisodeConfig:
     robot_move_sigma: float = 0.005 * IN  # choice: repeatability, fresh each move
     vap_arrival_sigma: float = 0.1 * IN  # choice: end of the planned gross motion, per axis
     vap_arrival_rot_sigma_deg: float = 0.1  # choice: its orientation error, per axis
-    ee_roll_stiffness: float = 2000.0  # choice (asal_batch.scene.EE_ROLL_STIFFNESS)
+    ee_roll_stiffness: float = 2000.0  # choice (asal_batch.vision.scene.EE_ROLL_STIFFNESS)
     ee_roll_stiffness_spread: float = 0.1  # choice: relative spread per episode
     # --- procedure -----------------------------------------------------------------
     approach: str = "incremental"  # paper §5.1; "tracking" is the §9 proposal

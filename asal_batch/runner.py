@@ -21,7 +21,7 @@ from asal_batch.episode import SCENARIO_NAMES, EpisodeConfig, build_install_tabl
 from asal_batch.guidance import procedure as P
 from asal_batch.plants import batch_model as bm
 from asal_batch.plants import grasp as G
-from asal_batch.sensing.noise import NoiseModelParams
+from asal_batch.sensing import NoiseModelParams
 
 IN = C.INCH
 #: Camera sensors: the statistical model of the batch runs, and rendered images.
@@ -78,9 +78,9 @@ class Runner:
             backend: ``"mjx"`` or ``"mujoco"``.
             sensor: ``"noise"`` (the statistical camera model, jitted over the batch)
                 or ``"vision"`` (rendered images through the OpenCV pipeline, one
-                episode at a time: :mod:`asal_batch.vision_episode`).
+                episode at a time: :mod:`asal_batch.vision.sensor`).
             vision_options: Keyword arguments of
-                :func:`asal_batch.vision_episode.vision_approach_batch`.
+                :func:`asal_batch.vision.sensor.vision_approach_batch`.
 
         Returns:
             One outcome row per episode.
@@ -107,7 +107,7 @@ class Runner:
                 jf = {key: jnp.asarray(v) for key, v in f.items()}
             n = int(np.asarray(p.install).shape[0])
             if sensor == "vision":
-                from asal_batch.vision_episode import vision_approach_batch
+                from asal_batch.vision.sensor import vision_approach_batch
 
                 a = vision_approach_batch(self, cfg, p, seed, point, attempt=k, **(vision_options or {}))
                 # The grasp plants are jitted per batch shape: pad to a fixed size so that

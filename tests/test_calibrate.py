@@ -1,5 +1,5 @@
-"""Calibration of the statistical camera model (asal_batch.sensing.calibrate) and
-the validation report (asal_batch.validate).
+"""Calibration of the statistical camera model (asal_batch.vision.validation.calibrate) and
+the validation report (asal_batch.vision.validation.validate).
 
 * The likelihood's per-image moments agree with Monte-Carlo draws of the sensor
   itself (noise.observe with fabrication shape terms): the calibration fits the
@@ -34,8 +34,8 @@ import numpy as np
 import pytest
 
 from asal_batch import constants as C
-from asal_batch.sensing import calibrate as K
-from asal_batch.sensing import noise as N
+from asal_batch.vision.validation import calibrate as K
+from asal_batch import sensing as N
 from asal_batch.sensing.camera import intrinsics
 
 SEED = 0
@@ -179,7 +179,7 @@ def test_unidentified_parameters_are_kept(synthetic):
 
 
 def test_tiny_rendered_grid_calibrates_and_reports(tmp_path, plan):
-    from asal_batch.validate import run_validation
+    from asal_batch.vision.validation.validate import run_validation
 
     res = run_validation(tmp_path, grid="tiny", seed=SEED, progress=False, steps=300, plan=plan)
     cal = res["calibration"]
@@ -200,7 +200,7 @@ def test_tiny_rendered_grid_calibrates_and_reports(tmp_path, plan):
     assert set(images["split"]) == {"fit", "held_out"}
     assert N.NoiseModelParams.load_json(tmp_path / "noise_params.json") == res["params"]
     assert N.NoiseModelParams.load_json(tmp_path / "noise_params_target.json") == res["params_target"]
-    from asal_batch import render as R
+    from asal_batch.vision import render as R
 
     perf = (tmp_path / "performance.md").read_text()
     assert "images/s" in perf
@@ -212,7 +212,7 @@ def test_tiny_rendered_grid_calibrates_and_reports(tmp_path, plan):
 
 def test_rendering_workers_give_the_same_images(plan):
     """Every draw depends on (seed, cell, image) only: two rendering processes give the one-process table."""
-    from asal_batch.validate import build_grid, render_images
+    from asal_batch.vision.validation.validate import build_grid, render_images
 
     cells = build_grid("tiny")
     one, _ = render_images(cells, 1, seed=SEED, progress=False, plan=plan)
@@ -364,7 +364,7 @@ def test_exact_model_misses_shrink_with_the_sample():
     24 %, so about 40 % of the cell-axes miss (seen: 1.7 of 4 in x); with 200 to
     about 5 %, so almost none do (seen: 0.04; no miss at all in 95 %).
     """
-    from asal_batch import validate as V
+    from asal_batch.vision.validation import validate as V
 
     # No outliers, no apparent-plane bias: each pose's spread is its centroid noise.
     params = TRUE_DOT.replace(outlier_prob=0.0, dot_plane_offset_m=0.0)
@@ -392,7 +392,7 @@ def test_shipped_calibration_is_reproduced_from_the_shipped_images(tmp_path):
     """
     from pathlib import Path
 
-    from asal_batch import validate as V
+    from asal_batch.vision.validation import validate as V
 
     root = Path(__file__).resolve().parents[1] / "studies"
     res = V.reanalyse(root / "validation_images.csv.gz", tmp_path)
@@ -410,7 +410,7 @@ def test_spread_and_bias_are_judged_from_min_poses():
     """A cell with fewer than MIN_POSES detected poses gets no spread or bias verdict; one with MIN_POSES does."""
     import pandas as pd
 
-    from asal_batch import validate as V
+    from asal_batch.vision.validation import validate as V
 
     rows = []
     for n_det in (V.MIN_POSES - 1, V.MIN_POSES):
@@ -439,7 +439,7 @@ def test_spread_interval_covers_heavy_tailed_spreads():
     """
     import pandas as pd
 
-    from asal_batch.validate import _spread_ci
+    from asal_batch.vision.validation.validate import _spread_ci
 
     rng = np.random.default_rng(7)
     dof, n, reps = 6, 200, 1000
@@ -469,7 +469,7 @@ def test_outlier_onset_table_shows_where_the_outliers_start():
     model with ``dot_saturated_outlier_prob`` 0, every bright bin (exposure
     > 1.05) lies above the model's rate, and a dim bin does not.
     """
-    from asal_batch import validate as V
+    from asal_batch.vision.validation import validate as V
 
     truth = TRUE_DOT.replace(outlier_prob=0.0, dot_saturated_outlier_prob=0.6, dot_outlier_exposure=1.0,
                              exposure_bleed=6.0)
@@ -500,7 +500,7 @@ def test_full_grid_appends_the_fit_only_levels_after_the_other_cells():
     """The fit-only fixed levels come after every other cell (so the shipped table's draws, keyed by
     cell index, are those of the grid without them), only on fit ranges, one cell per lens, fit
     range and level; the held-out part is the same as without them."""
-    from asal_batch import validate as V
+    from asal_batch.vision.validation import validate as V
 
     grid = V.build_grid("full")
     g = V.GRIDS["full"]
@@ -521,7 +521,7 @@ def test_full_grid_appends_the_fit_only_levels_after_the_other_cells():
 
 def test_blur_margin_fit_is_bounded_by_one_full_well_of_bloom():
     """The blur margin's free parameter maps every real to (0, BLEED_BLUR_MAX_PX) and round-trips a value."""
-    from asal_batch.sensing import calibrate as K
+    from asal_batch.vision.validation import calibrate as K
 
     for x in (-50.0, 0.0, 50.0):
         v = float(K._from_free("bleed_blur_px", jnp.asarray(x)))

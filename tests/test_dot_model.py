@@ -21,8 +21,8 @@ import pytest
 
 from asal_batch import constants as C
 from asal_batch.sensing import camera as cam
-from asal_batch.sensing import noise as N
-from asal_batch.sensing import pipeline as P
+from asal_batch import sensing as N
+from asal_batch.vision import pipeline as P
 
 INCH = C.INCH
 EYE = jnp.eye(3)
@@ -299,7 +299,7 @@ def test_oversized_dot_bleeds_an_unevenly_lit_target():
 
 def test_oversize_constants_follow_the_camera_and_pipeline():
     """The reaches solve the pipeline's size test and the pair's gap on the CCD model's bloom ellipse."""
-    from asal_batch.sensing import ccd
+    from asal_batch.vision import ccd
 
     c, p = ccd.CCDParams(), P.PipelineParams()
     x = N.OVERSIZE_REACH_RADII
@@ -327,7 +327,7 @@ def test_bloom_common_moves_are_drawn_as_the_moments_say():
     do carry them. Below the first bloom
     level the weight is 0.
     """
-    from asal_batch.sensing import calibrate as K
+    from asal_batch.vision.validation import calibrate as K
 
     tv = _target([0.0, 0.0, 10.0 * INCH], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0])
     e1, e0 = (np.exp(np.asarray(N.dot_log_exposures(tv.centre, tv.u, tv.v, i)[0])).max() for i in (1.0, 0.0))

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from asal_batch import constants as C
-from asal_batch.scene import build_install_scene, measure_capture_zone
+from asal_batch.vision.scene import build_install_scene, measure_capture_zone
 
 # Paper §3 (FACTS.md), typed here on purpose: the compiled hardware must match the
 # paper, not merely the constants it was built from.
@@ -176,7 +176,7 @@ def test_roll_compliance_reads_on_the_wrist_sensor(scene5):
     roll = data.qpos[model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "ee_roll")]]
     torque = data.sensordata[model.sensor_adr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, "wrist_torque")]:][:3]
     expected = 20.0 * C.END_EFFECTOR_LENGTH / 2
-    from asal_batch.scene import EE_ROLL_STIFFNESS
+    from asal_batch.vision.scene import EE_ROLL_STIFFNESS
 
     assert roll > 0 and abs(roll * EE_ROLL_STIFFNESS - expected) < 0.05 * expected
     assert abs(abs(torque[0]) - expected) < 0.05 * expected

@@ -18,7 +18,7 @@ import pytest
 
 from asal_batch import constants as C
 from asal_batch.sensing import camera as cam
-from asal_batch.sensing import noise as N
+from asal_batch import sensing as N
 
 INCH = C.INCH
 PARAMS = N.NoiseModelParams()

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from asal_batch import constants as C
-from asal_batch.render import bright_blobs, camera_pose, project, render_cameras, render_vap_view
-from asal_batch.scene import build_install_scene
+from asal_batch.vision.render import bright_blobs, camera_pose, project, render_cameras, render_vap_view
+from asal_batch.vision.scene import build_install_scene
 
 #: A dot counts as seen when a bright blob's centroid lies this close to its projection [px].
 MATCH_PX = 1.5
@@ -104,7 +104,7 @@ def test_supersampled_render_keeps_the_camera(plan):
     pixel. Tolerance: 0.1 px per dot (the plain render's 4x multisampling
     alone moves a centroid by ~0.02 px).
     """
-    from asal_batch.render import render_radiance
+    from asal_batch.vision.render import render_radiance
 
     scene = build_install_scene(plan, 5)
     model, data = scene.compile()
@@ -124,7 +124,7 @@ def test_supersampled_render_keeps_the_camera(plan):
 
 def test_downsample_averages_blocks():
     """Image pixel (i, j) is the mean of rendered rows 2i..2i+1, columns 2j..2j+1."""
-    from asal_batch.render import downsample
+    from asal_batch.vision.render import downsample
 
     hi = np.arange(4 * 6 * 3, dtype=np.float32).reshape(4, 6, 3)
     lo = downsample(hi, 2)

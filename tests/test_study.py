@@ -292,7 +292,7 @@ def test_readme_lists_every_config_key_with_its_default():
 def test_noise_params_file_is_checked_resolved_and_hashed(tmp_path):
     """[study] noise_params: read relative to the study file, validated, written back
     absolute, loaded as the camera model, and part of the study hash."""
-    from asal_batch.sensing.noise import NoiseModelParams
+    from asal_batch.sensing import NoiseModelParams
     from asal_batch.study.config import StudyError, load_study
     from asal_batch.study.store import study_hash
 

@@ -7,8 +7,8 @@ appears turned 180 deg relative to the left one (its receptacle points the
 other way along the strut).
 
 Renders run with shadows off (speed; the shadow bias is the noise model's
-business) through :func:`asal_batch.validate.make_shooter` (HDR radiance as
-:func:`asal_batch.render.render_radiance`, so that the CCD model sees
+business) through :func:`asal_batch.vision.validation.validate.make_shooter` (HDR radiance as
+:func:`asal_batch.vision.render.render_radiance`, so that the CCD model sees
 over-exposure; only the rendering camera's housing lit). Seeds: CCD noise seed 7 unless stated.
 Tolerances: 0.05 in per axis on the target centre (the brief), 1 px on dot
 identification.
@@ -20,10 +20,10 @@ import numpy as np
 import pytest
 
 from asal_batch import constants as C
-from asal_batch.sensing import ccd
-from asal_batch.sensing import pipeline as P
-from asal_batch.sensing.noise import variable_intensity
-from asal_batch.validate import make_shooter
+from asal_batch.vision import ccd
+from asal_batch.vision import pipeline as P
+from asal_batch.sensing import variable_intensity
+from asal_batch.vision.validation.validate import make_shooter
 
 INSTALL = 5
 #: Target-centre tolerance per camera axis [in] (the brief; the paper's pose
@@ -41,7 +41,7 @@ def _variable(range_in: float) -> float:
 
 @pytest.fixture(scope="module")
 def shoot(plan, install5_shooter):
-    """Module-wide cached :func:`asal_batch.validate.make_shooter` on the session's install-5 shooter."""
+    """Module-wide cached :func:`asal_batch.vision.validation.validate.make_shooter` on the session's install-5 shooter."""
     return make_shooter(plan, INSTALL, shooter=install5_shooter)
 
 
@@ -342,7 +342,7 @@ def test_bloom_moves_a_dot_only_once_its_plateau_passes_the_first_bloom_level(in
     their moves across the columns stay smaller. 3 poses of the 12 mm, 10.5 in
     cell, seed 1.
     """
-    from asal_batch.validate import bloom_centroid_shifts
+    from asal_batch.vision.validation.validate import bloom_centroid_shifts
 
     df = bloom_centroid_shifts([0.9, 0.98], lens="12mm", range_in=10.5, poses=3, shooter=install5_shooter)
     low = df[df["exposure"] == 0.9]
@@ -354,7 +354,7 @@ def test_bloom_moves_a_dot_only_once_its_plateau_passes_the_first_bloom_level(in
     assert hit["dy_px"].abs().mean() > hit["dx_px"].abs().mean(), hit
     # Below the bloom the pattern's scale is untouched; the reader of the scale
     # sees every fully matched image.
-    from asal_batch.validate import bloom_scale_changes
+    from asal_batch.vision.validation.validate import bloom_scale_changes
 
     sc = bloom_scale_changes(df)
     assert len(sc[sc["exposure"] == 0.9]) == 3 * len(install5_shooter.sides), sc
@@ -371,7 +371,7 @@ def test_bloom_scale_changes_reads_a_common_scale_change_and_ignores_a_common_sh
     unmatched is dropped; a table without the dots' positions is refused."""
     import pandas as pd
 
-    from asal_batch.validate import bloom_scale_changes
+    from asal_batch.vision.validation.validate import bloom_scale_changes
 
     pos = np.array([[100.0, 50.0], [140.0, 52.0], [141.0, 90.0], [99.0, 91.0], [112.0, 60.0]])
     r = pos - pos.mean(axis=0)
@@ -394,7 +394,7 @@ def test_bloom_common_modes_summarise_the_probe_per_band():
     rows with no first-band image are refused."""
     import pandas as pd
 
-    from asal_batch.validate import bloom_common_modes
+    from asal_batch.vision.validation.validate import bloom_common_modes
 
     pos = np.array([[100.0, 50.0], [140.0, 52.0], [141.0, 90.0], [99.0, 91.0], [112.0, 60.0]])
     r = pos - pos.mean(axis=0)

@@ -22,7 +22,7 @@ import numpy as np
 
 from asal_batch import constants as C
 from asal_batch.sensing import camera as cam_model
-from asal_batch.sensing import noise as noise_model
+from asal_batch import sensing as noise_model
 from asal_batch.truss.geometry import aim_pitch
 
 IN = C.INCH
@@ -374,7 +374,7 @@ def tick_decide(cfg, consts: ApproachConsts, params, row, st: ApproachState, pos
     own_ok = owns.detected & look
     err_tool = (owns.position - owns.true_position) @ CAM_ROT.T  # camera -> tool axes
     within = (jnp.abs(err_tool) <= 0.25 * IN) & own_ok[:, None]
-    ang_bad = (jnp.abs(jnp.degrees(noise_model._wrap(owns.angles - owns.true_angles))) > 5.0)[:, 1:].any(-1) & own_ok
+    ang_bad = (jnp.abs(jnp.degrees(noise_model.wrap_angle(owns.angles - owns.true_angles))) > 5.0)[:, 1:].any(-1) & own_ok
     rng = jnp.linalg.norm(owns.true_position, axis=-1)
     miss = owns.in_view & ~owns.detected & look
     st = st._replace(

@@ -8,7 +8,7 @@ What is integrated physics and what is exact kinematics (the design decision):
   cheap.
 * The grasp sequence is integrated physics. Each receptacle sits on a compliant
   pivot (two hinges about its attached end plus a stiff slide along the arm,
-  stiffness from the frame model's compliance, as in :mod:`asal_batch.scene`);
+  stiffness from the frame model's compliance, as in :mod:`asal_batch.vision.scene`);
   the end-effector hangs from the robot wrist by a compliant roll joint (the
   wrist rolls under load, paper §3); a captured receptacle is held at its
   finger pair's capture centre by a ``connect`` equality switched on with

@@ -22,7 +22,7 @@ distribution whose shape follows the paper and a camera's physics:
   and range ``sigma = s_range_px * z^2 / (f * extent)`` (depth from apparent
   size). Halving the focal length (6 mm lens) doubles both.
 * Fabrication shape (§3, §7; found on rendered images, see
-  :mod:`asal_batch.validate`): dot-location errors do more than shift the
+  :mod:`asal_batch.vision.validation.validate`): dot-location errors do more than shift the
   pattern. Their isotropic scale part ``s`` reads as a range error
   (depth from size: the estimate scales by ``1 - fab_scale_gain * s``); their
   anisotropic part ``a >= 0`` biases the range short, because a planar pose
@@ -61,8 +61,6 @@ import numpy as np
 
 from asal_batch import constants as C
 from asal_batch.sensing.camera import CameraIntrinsics, project, vector_to_camera, world_to_camera
-from asal_batch.sensing.ccd import CCDParams
-from asal_batch.sensing.pipeline import PipelineParams
 
 # ---------------------------------------------------------------------------
 # Quantities derived from constants.py (not parameters: they are the hardware)
@@ -92,7 +90,7 @@ BLEED_PAIR = tuple(int(i) for i in min(
 BLEED_GAP = float(np.linalg.norm(DOT_UV[BLEED_PAIR[0]] - DOT_UV[BLEED_PAIR[1]])) - 2.0 * DOT_RADIUS
 #: Housing lights in the camera frame (OpenCV axes): a ring of radius
 #: ``LIGHT_RING_RADIUS_IN`` in the lens plane, every lamp pointing along the
-#: optical axis (asal_batch.scene puts them there).
+#: optical axis (asal_batch.vision.scene puts them there).
 _RING_ANGLES = 2.0 * np.pi * np.arange(C.LIGHTS_PER_HOUSING) / C.LIGHTS_PER_HOUSING
 HOUSING_LIGHTS_CAM = C.LIGHT_RING_RADIUS_IN * C.INCH * np.stack(
     [-np.cos(_RING_ANGLES), -np.sin(_RING_ANGLES), np.zeros_like(_RING_ANGLES)], axis=1)
@@ -122,13 +120,13 @@ DOT_BLOOM_SECOND_EXPOSURE = 1.065
 DOT_BLOOM_SECOND_GAIN = 3.2
 #: Bloom reach per full well of excess charge [px], and its stretch along the
 #: CCD columns: those of the camera model the renders go through.
-BLOOM_PX_PER_FULLWELL = float(CCDParams().bloom_px_per_fullwell)
-BLOOM_COLUMN_STRETCH = float(CCDParams().bloom_column_stretch)
+BLOOM_PX_PER_FULLWELL = float(C.CCD_BLOOM_PX_PER_FULLWELL)
+BLOOM_COLUMN_STRETCH = float(C.CCD_BLOOM_COLUMN_STRETCH)
 #: Bloom reach (across the columns), in dot radii, at which a dot fails the
 #: pipeline's size test: the blob's equivalent diameter passes ``g`` =
 #: ``PipelineParams.dot_size_range[1]`` (2.5) dot diameters when ``(1 + x)
 #: (1 + k x) = g^2``, ``k`` the column stretch: x = 1.21.
-_SIZE_LIMIT = float(PipelineParams().dot_size_range[1])
+_SIZE_LIMIT = float(C.PIPELINE_DOT_SIZE_RANGE[1])
 OVERSIZE_REACH_RADII = float((-(1.0 + BLOOM_COLUMN_STRETCH)
                               + math.sqrt((1.0 + BLOOM_COLUMN_STRETCH) ** 2
                                           - 4.0 * BLOOM_COLUMN_STRETCH * (1.0 - _SIZE_LIMIT**2)))
@@ -148,7 +146,7 @@ _DOT_OUTLIER_STREAM = 0x646F7432
 _DOT_COMMON_STREAM = 0x646F7433
 
 
-def _tiny(x) -> jnp.ndarray:
+def float_tiny(x) -> jnp.ndarray:
     """Smallest positive normal float of ``x``'s dtype, for log/divide guards."""
     return jnp.asarray(jnp.finfo(jnp.result_type(x, jnp.float32)).tiny)
 
@@ -684,7 +682,7 @@ def log_exposure(params: NoiseModelParams, p_cam, intensity):
         log(E), shape (...).
     """
     p = jnp.asarray(p_cam)
-    tiny = _tiny(p)
+    tiny = float_tiny(p)
     r = jnp.maximum(jnp.linalg.norm(p, axis=-1), tiny)
     cos_off = jnp.maximum(p[..., 2] / r, tiny)
     return (
@@ -697,7 +695,7 @@ def log_exposure(params: NoiseModelParams, p_cam, intensity):
 def _dot_radiance(q, n_t, intensity):
     """Diffuse radiance of a white dot lit by the housing and the room (arbitrary units).
 
-    The lighting of the render (:mod:`asal_batch.scene`): each housing lamp a
+    The lighting of the render (:mod:`asal_batch.vision.scene`): each housing lamp a
     spotlight along the optical axis (``cos^LIGHT_EXPONENT`` inside
     ``LIGHT_CUTOFF_DEG``, attenuation ``LIGHT_ATTENUATION``) times the
     Lambert cosine; the room light a directional light from the camera plus
@@ -713,7 +711,7 @@ def _dot_radiance(q, n_t, intensity):
     """
     lamps = jnp.asarray(HOUSING_LIGHTS_CAM, q.dtype)
     d = q[..., None, :] - lamps  # lamp -> dot, (..., lamps, 3)
-    dist = jnp.maximum(jnp.linalg.norm(d, axis=-1), _tiny(q))
+    dist = jnp.maximum(jnp.linalg.norm(d, axis=-1), float_tiny(q))
     cos_spot = d[..., 2] / dist
     spot = jnp.where(cos_spot > math.cos(math.radians(C.LIGHT_CUTOFF_DEG)),
                      jnp.maximum(cos_spot, 0.0) ** C.LIGHT_EXPONENT, 0.0)
@@ -758,7 +756,7 @@ def dot_log_exposures(centre_c, u_c, v_c, intensity):
     uv = jnp.asarray(DOT_UV, dtype)
     q = centre_c + uv[:, 0:1] * u_c + uv[:, 1:2] * v_c
     ref = reference_radiance(dtype)
-    tiny = _tiny(centre_c)
+    tiny = float_tiny(centre_c)
     log_dots = jnp.log(jnp.maximum(_dot_radiance(q, jnp.broadcast_to(n_t, q.shape), intensity), tiny) / ref)
     log_centre = jnp.log(jnp.maximum(_dot_radiance(centre_c, n_t, intensity), tiny) / ref)
     return log_dots, log_centre
@@ -882,7 +880,7 @@ def log_image_scale(p_cam, f_px):
         Log scale ratio, shape (...).
     """
     p = jnp.asarray(p_cam)
-    r = jnp.maximum(jnp.linalg.norm(p, axis=-1), _tiny(p))
+    r = jnp.maximum(jnp.linalg.norm(p, axis=-1), float_tiny(p))
     return jnp.log(f_px / (r * SIZE_REF))
 
 
@@ -901,7 +899,7 @@ def fit_probability(params: NoiseModelParams, fab_residual, depth, f_px):
         about ``fab_fit_limit_px``: 1 for a perfect target.
     """
     res = jnp.asarray(fab_residual)
-    tiny = _tiny(res)
+    tiny = float_tiny(res)
     res_px = res * f_px / jnp.maximum(jnp.asarray(depth, res.dtype), tiny)
     return fit_probability_px(params, res_px)
 
@@ -919,7 +917,7 @@ def fit_probability_px(params: NoiseModelParams, residual_px):
         ``fab_fit_width``.
     """
     res = jnp.asarray(residual_px)
-    tiny = _tiny(res)
+    tiny = float_tiny(res)
     z = (jnp.log(params.fab_fit_limit_px) - jnp.log(jnp.maximum(res, tiny))) / params.fab_fit_width
     return jax.nn.sigmoid(z)
 
@@ -1004,7 +1002,7 @@ def _normalise_isotropic(d):
     n = d.shape[0]
     m = jnp.mean(d, axis=0)
     c = d - m
-    beta = jnp.sqrt(2.0 * n / jnp.maximum(jnp.sum(c * c), _tiny(d)))
+    beta = jnp.sqrt(2.0 * n / jnp.maximum(jnp.sum(c * c), float_tiny(d)))
     one, zero = jnp.ones((), d.dtype), jnp.zeros((), d.dtype)
     t = jnp.array([[1.0 / beta, zero, m[0]], [zero, 1.0 / beta, m[1]], [zero, zero, one]])
     ti = jnp.array([[beta, zero, -beta * m[0]], [zero, beta, -beta * m[1]], [zero, zero, one]])
@@ -1066,7 +1064,7 @@ def _ippe_rotations(jac, v):
     gamma = jnp.sqrt(0.5 * (ata[0, 0] + ata[1, 1]
                             + jnp.sqrt((ata[0, 0] - ata[1, 1]) ** 2 + 4.0 * ata[0, 1] ** 2)))
     r = a / gamma
-    tiny = _tiny(r)
+    tiny = float_tiny(r)
     b0 = jnp.sqrt(jnp.maximum(1.0 - r[0, 0] ** 2 - r[1, 0] ** 2, tiny))
     b1 = jnp.sqrt(jnp.maximum(1.0 - r[0, 1] ** 2 - r[1, 1] ** 2, tiny))
     b1 = jnp.where(-r[0, 0] * r[0, 1] - r[1, 0] * r[1, 1] < 0.0, -b1, b1)
@@ -1132,7 +1130,7 @@ def planar_pose_branches(img):
 def planar_pose(img):
     """The pipeline's planar pose of the nominal dot pattern from normalised image points.
 
-    A pure-JAX transcription of the estimator :mod:`asal_batch.sensing.pipeline`
+    A pure-JAX transcription of the estimator :mod:`asal_batch.vision.pipeline`
     calls (``cv2.solvePnPGeneric`` with ``SOLVEPNP_IPPE``): the model is
     centred on its dot centroid, the homography estimated (:func:`_homography`),
     both IPPE rotations read off it, each given its least-squares translation,
@@ -1226,7 +1224,7 @@ def dot_bloom_common_sigma(params: NoiseModelParams, log_e_peak, depth, f_px):
         shift along image x and y (normalised: px / f).
     """
     w = dot_bloom_common_weight(params, log_e_peak)
-    radius_px = TARGET_EXTENT * f_px / jnp.maximum(jnp.abs(depth), _tiny(jnp.asarray(depth)))
+    radius_px = TARGET_EXTENT * f_px / jnp.maximum(jnp.abs(depth), float_tiny(jnp.asarray(depth)))
     return jnp.stack([w * params.dot_bloom_common_radial_px / radius_px,
                       w * params.dot_bloom_common_x_px / f_px, w * params.dot_bloom_common_y_px / f_px], axis=-1)
 
@@ -1392,7 +1390,7 @@ def target_angles(n_cam, u_cam):
     return jnp.stack([roll, pitch, yaw], axis=-1)
 
 
-def _wrap(a):
+def wrap_angle(a):
     """Wrap angles to (-pi, pi]."""
     return jnp.arctan2(jnp.sin(a), jnp.cos(a))
 
@@ -1428,7 +1426,7 @@ def visibility(params: NoiseModelParams, centre_c, u_c, v_c, n_c, intr: CameraIn
         & (px[:, 1] >= margin - 0.5)
         & (px[:, 1] <= intr.height - 0.5 - margin)
     )
-    r = jnp.maximum(jnp.linalg.norm(centre_c), _tiny(centre_c))
+    r = jnp.maximum(jnp.linalg.norm(centre_c), float_tiny(centre_c))
     cos_view = -jnp.dot(n_c, centre_c) / r
     facing = cos_view >= jnp.cos(jnp.deg2rad(params.max_view_angle_deg))
     return in_front & facing & jnp.all(inside), cos_view
@@ -1494,7 +1492,7 @@ def observe(
     v_w = jnp.asarray(target.v, dtype)
     n_w = jnp.asarray(target.normal, dtype)
     fab = jnp.zeros(3, dtype) if fab_bias is None else jnp.asarray(fab_bias, dtype)
-    tiny = _tiny(cam_pos)
+    tiny = float_tiny(cam_pos)
 
     centre_c = world_to_camera(centre_w, cam_pos, cam_rot)
     u_c = vector_to_camera(u_w, cam_rot)
@@ -1592,7 +1590,7 @@ def observe(
     flip = jax.random.uniform(k_flip, dtype=dtype) < params.flip_prob
     n_seen = jnp.where(flip, n_mirror, n_c)
     angle_noise = jax.random.normal(k_angle, (3,), dtype) * jnp.deg2rad(params.angle_sigma_deg)
-    angles = _wrap(target_angles(n_seen, u_c) + angle_noise)
+    angles = wrap_angle(target_angles(n_seen, u_c) + angle_noise)
 
     return ImageObservation(
         in_view=in_view,

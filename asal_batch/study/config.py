@@ -135,7 +135,7 @@ class Study:
 
     def camera_model(self):
         """The statistical camera model's parameters: the study's file, or the defaults."""
-        from asal_batch.sensing.noise import NoiseModelParams
+        from asal_batch.sensing import NoiseModelParams
 
         return NoiseModelParams() if self.noise_params is None else NoiseModelParams.load_json(self.noise_params)
 
@@ -470,7 +470,7 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
             bad("noise_params", f"is not a usable file name ({getattr(exc, 'strerror', None) or exc})")
         if not is_file:
             bad("noise_params", f"is not a file (read relative to the study file: {noise_params})")
-        from asal_batch.sensing.noise import NoiseModelParams
+        from asal_batch.sensing import NoiseModelParams
 
         try:
             NoiseModelParams.load_json(noise_params)

@@ -8,13 +8,13 @@ errors and mask shift, §3, §7), lens (12 mm, 6 mm; §3) and camera side -- it
 renders many images of install 5 with MuJoCo (random small perturbations of
 the camera pose, fabrication drawn per image and applied to the target's dots
 in the model, so the images carry them), exposes them through the CCD model
-(:mod:`asal_batch.sensing.ccd`: saturation, blooming, noise) and runs the
-OpenCV pose pipeline (:mod:`asal_batch.sensing.pipeline`) on them. For each
+(:mod:`asal_batch.vision.ccd`: saturation, blooming, noise) and runs the
+OpenCV pose pipeline (:mod:`asal_batch.vision.pipeline`) on them. For each
 cell it sets the pipeline's error per camera axis (bias, spread) and its
 detection and identification rates beside the statistical model's
 prediction for the same images, with the default parameters (as the batch
 runs use them today) and with parameters calibrated by maximum likelihood
-(:mod:`asal_batch.sensing.calibrate`) on a *fit* part of the grid; the
+(:mod:`asal_batch.vision.validation.calibrate`) on a *fit* part of the grid; the
 *held-out* part (alternate ranges) checks the calibration against the
 issue's acceptance criteria: per-axis spread within 20 %, bias within
 0.02 in, detection probability within 0.05.
@@ -26,7 +26,7 @@ renderer :class:`InstallShooter` (and :func:`make_shooter`, the cached
 helper the pipeline tests use) can be used alone.
 
 The report's matched-episode section is
-:func:`asal_batch.vision_episode.matched_comparison` (the same installations
+:func:`asal_batch.vision.sensor.matched_comparison` (the same installations
 run with the rendered vision sensor and the statistical one).
 
 Frames and units: errors are in the camera frame (OpenCV axes: x right, y
@@ -51,9 +51,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 
 from asal_batch import constants as C
-from asal_batch.render import camera_pose, displace_target, scale_lights, target_geoms
-from asal_batch.scene import build_install_scene
-from asal_batch.sensing import pipeline as P
+from asal_batch.vision.render import camera_pose, displace_target, scale_lights, target_geoms
+from asal_batch.vision.scene import build_install_scene
+from asal_batch.vision import pipeline as P
 
 #: Install rendered: 5 (B1-T0), a two-receptacle install whose left camera
 #: also sees a second target of its node (the paper's §7 multiple-target
@@ -121,7 +121,7 @@ class Cell:
     def intensity(self) -> float:
         """Light intensity of the cell's images (the variable schedule at its range)."""
         if self.lighting == "variable":
-            from asal_batch.sensing.noise import variable_intensity
+            from asal_batch.sensing import variable_intensity
 
             return float(variable_intensity(self.range_in * C.INCH))
         return float(self.level)
@@ -226,16 +226,16 @@ class InstallShooter:
         lens: ``"12mm"`` or ``"6mm"``.
         shadows: Let the housing lights cast shadows (about 4x slower).
         supersample: Render block per image pixel
-            (:data:`asal_batch.render.SUPERSAMPLE` if None).
+            (:data:`asal_batch.vision.render.SUPERSAMPLE` if None).
         fitted_take: Bracket over-white frames with the fitted third take
-            (:data:`asal_batch.render.FITTED_TAKE` if None).
+            (:data:`asal_batch.vision.render.FITTED_TAKE` if None).
     """
 
     def __init__(self, plan, install: int = DEFAULT_INSTALL, lens: str = C.DEFAULT_LENS,
                  shadows: bool = False, supersample: int | None = None, fitted_take: bool | None = None):
         import mujoco
 
-        from asal_batch.render import FITTED_TAKE, SUPERSAMPLE, picture_option
+        from asal_batch.vision.render import FITTED_TAKE, SUPERSAMPLE, picture_option
 
         self.plan = plan
         self.supersample = SUPERSAMPLE if supersample is None else int(supersample)
@@ -332,7 +332,7 @@ class InstallShooter:
             cam_rot: Its believed orientation (columns = OpenCV axes).
 
         Returns:
-            List of :class:`~asal_batch.sensing.pipeline.ExpectedTarget`, the
+            List of :class:`~asal_batch.vision.pipeline.ExpectedTarget`, the
             own receptacle named ``"own"``.
         """
 
@@ -357,7 +357,7 @@ class InstallShooter:
 
     # -- rendering --------------------------------------------------------------
     def _render(self, cam: str) -> np.ndarray:
-        from asal_batch.render import housing_lights, offscreen_renderer
+        from asal_batch.vision.render import housing_lights, offscreen_renderer
 
         if self._renderer is None:
             self._renderer = offscreen_renderer(self.model, supersample=self.supersample)
@@ -368,10 +368,10 @@ class InstallShooter:
     def radiance(self, side: str, headroom: float = 16.0, fitted: bool | None = None) -> np.ndarray:
         """Linear radiance (H, W, 3) of a camera, values above 8-bit white kept.
 
-        As :func:`asal_batch.render.render_radiance` (:func:`asal_batch.render.bracketed_radiance`:
+        As :func:`asal_batch.vision.render.render_radiance` (:func:`asal_batch.vision.render.bracketed_radiance`:
         dimmed takes only when some pixel clipped), with a persistent renderer.
         """
-        from asal_batch.render import bracketed_radiance
+        from asal_batch.vision.render import bracketed_radiance
 
         return bracketed_radiance(lambda: self._render(f"cam_{side}"), self.model, headroom, self.supersample,
                                   self.fitted_take if fitted is None else fitted)
@@ -484,8 +484,8 @@ def _perturbed(nominal: np.ndarray, d_pos: np.ndarray, d_rot: np.ndarray) -> np.
 def _image_rows(shooter: InstallShooter, cell: Cell, cell_index: int, image: int, seed: int,
                 pipeline: P.PipelineParams | None = None) -> list[dict]:
     """Render one perturbed pose of a cell (both cameras) and run the pipeline on each image."""
-    from asal_batch.sensing import ccd
-    from asal_batch.sensing.noise import target_angles
+    from asal_batch.vision import ccd
+    from asal_batch.sensing import target_angles
 
     pipeline = pipeline or P.PipelineParams()
     # Every draw of an image depends on (seed, cell, image) only: any image can be
@@ -608,9 +608,9 @@ def render_images(cells: Sequence[Cell], images_per_cell: int, seed: int = 0, pr
         workers: Rendering processes. Every draw depends on (seed, cell,
             image) only, so the table is the same for any number of workers.
         supersample: Render block per image pixel
-            (:data:`asal_batch.render.SUPERSAMPLE` if None).
+            (:data:`asal_batch.vision.render.SUPERSAMPLE` if None).
         fitted_take: Fitted third bracket take
-            (:data:`asal_batch.render.FITTED_TAKE` if None).
+            (:data:`asal_batch.vision.render.FITTED_TAKE` if None).
         pipeline: Pipeline parameters (the defaults if None).
 
     Returns:
@@ -628,7 +628,7 @@ def render_images(cells: Sequence[Cell], images_per_cell: int, seed: int = 0, pr
         from asal_batch.truss.script import load_plan
 
         plan = load_plan()
-    from asal_batch import render as R
+    from asal_batch.vision import render as R
 
     # Resolved here, so that spawned workers render as this process would.
     supersample = R.SUPERSAMPLE if supersample is None else int(supersample)
@@ -680,7 +680,7 @@ def add_predictions(images, params_by_label: dict):
     Returns:
         The table with the columns added.
     """
-    from asal_batch.sensing import calibrate as K
+    from asal_batch.vision.validation import calibrate as K
 
     out = images.copy()
     batch = K.batch_from_table(out)
@@ -892,7 +892,7 @@ def exact_model_misses(images, params, reps: int = 200, seed: int = 0,
         :func:`acceptance_summary`), plus ``"P(no miss)"``, the fraction of
         replicates in which no check of any criterion failed, and ``"reps"``.
     """
-    from asal_batch.sensing import calibrate as K
+    from asal_batch.vision.validation import calibrate as K
 
     is_held = images["split"].to_numpy() == "held_out"
     held = images[is_held].reset_index(drop=True)
@@ -980,8 +980,8 @@ def outlier_onset_table(images, params, z_limit: float = OUTLIER_Z,
     import pandas as pd
     from scipy import stats
 
-    from asal_batch.sensing import calibrate as K
-    from asal_batch.sensing import noise as N
+    from asal_batch.vision.validation import calibrate as K
+    from asal_batch import sensing as N
     from asal_batch.study.summary import wilson_interval
 
     if not (math.isfinite(z_limit) and z_limit > 0.0):
@@ -1084,8 +1084,8 @@ def bloom_centroid_shifts(exposures: Sequence[float], lens: str = C.DEFAULT_LENS
     import jax.numpy as jnp
     import pandas as pd
 
-    from asal_batch.sensing import ccd
-    from asal_batch.sensing import noise as N
+    from asal_batch.vision import ccd
+    from asal_batch import sensing as N
     from asal_batch.sensing.camera import intrinsics, project
 
     exposures = [float(e) for e in exposures]
@@ -1398,7 +1398,7 @@ def _onset_figure(onset, out: Path, plt) -> str:
 def _markdown(df, columns: Sequence[str], headers: Sequence[str] | None = None, digits: int = 4) -> str:
     """Columns of a table as Markdown (``study.report.markdown_table``): floats to ``digits``
     significant digits, pass flags as pass/FAIL, unjudged cells as ``-``."""
-    from asal_batch.study.report import markdown_table
+    from asal_batch.tables import markdown_table
 
     headers = list(headers or columns)
     t = df[list(columns)].reset_index(drop=True)
@@ -1506,7 +1506,7 @@ def _exact_md(exact: dict | None) -> str:
 
 
 def _calibration_md(res, acc_cal, acc_def, acc_fit, images, res_ns, acc_ns, exact=None) -> str:
-    from asal_batch.sensing.noise import NoiseModelParams
+    from asal_batch.sensing import NoiseModelParams
 
     default = NoiseModelParams()
     fit_r = sorted(set(images.loc[images["split"] == "fit", "range_in"]), reverse=True)
@@ -1616,7 +1616,7 @@ def _performance_md(images, wall_s: float, machine: dict, load_start: str, stage
 
 
 def matched_comparison_section(out_dir, quick: bool, seed: int, plan=None, progress: bool = True) -> str:
-    """The matched-episode comparison (:func:`asal_batch.vision_episode.matched_comparison`).
+    """The matched-episode comparison (:func:`asal_batch.vision.sensor.matched_comparison`).
 
     Args:
         out_dir: Report folder (the comparison writes its own files there).
@@ -1628,7 +1628,7 @@ def matched_comparison_section(out_dir, quick: bool, seed: int, plan=None, progr
     Returns:
         Markdown: the comparison's section of the report.
     """
-    from asal_batch.vision_episode import matched_comparison
+    from asal_batch.vision.sensor import matched_comparison
 
     text = matched_comparison(str(out_dir), quick, seed, plan=plan, progress=progress)
     return text if text.lstrip().startswith("#") else "## Matched episodes\n\n" + text
@@ -1653,10 +1653,10 @@ def run_validation(out_dir, quick: bool = False, seed: int = 0, progress: bool =
         grid: Grid preset overriding ``quick`` (``"tiny"`` for tests).
         steps: Adam steps of the calibration.
         plan: Assembly plan (the default plan if None).
-        matched: Run the matched-episode hook (``asal_batch.vision_episode``);
+        matched: Run the matched-episode hook (``asal_batch.vision.sensor``);
             None: run it except on the ``"tiny"`` grid (tests).
         spread_weight: Weight of the calibration's spread stage
-            (:func:`asal_batch.sensing.calibrate.calibrate`); None: its default,
+            (:func:`asal_batch.vision.validation.calibrate.calibrate`); None: its default,
             0: maximum likelihood only.
         workers: Rendering processes (:func:`render_images`).
 
@@ -1729,8 +1729,8 @@ def _analyse(images, out: Path, wall: float, load_start: str, header: str, steps
              quick: bool, seed: int, plan=None, progress: bool = False,
              spread_weight: float | None = None) -> dict:
     """Calibrate on the fit part, predict, summarise, check, plot and write the report."""
-    from asal_batch.sensing import calibrate as K
-    from asal_batch.sensing.noise import NoiseModelParams
+    from asal_batch.vision.validation import calibrate as K
+    from asal_batch.sensing import NoiseModelParams
 
     t_stage = time.perf_counter()
     fit_rows = images[images["split"] == "fit"]
@@ -1832,7 +1832,7 @@ def add_validate_arguments(p) -> None:
                         f"{GRIDS['quick']['images']} with --quick)")
     p.add_argument("--spread-weight", metavar="W", type=float, default=None,
                    help="weight of the calibration's spread stage (default: the cross-validated "
-                        "asal_batch.sensing.calibrate.SPREAD_WEIGHT; 0: maximum likelihood only)")
+                        "asal_batch.vision.validation.calibrate.SPREAD_WEIGHT; 0: maximum likelihood only)")
     p.add_argument("--workers", metavar="N", type=int, default=1,
                    help="rendering processes (default 1; the images are the same for any N)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

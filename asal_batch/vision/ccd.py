@@ -17,7 +17,7 @@ estimator:
 
 Input is either an 8-bit RGB render (clamped at white, so over-exposure beyond
 1.0 is lost and blooming is underestimated) or the float radiance of
-:func:`asal_batch.render.render_radiance`, which keeps values above white.
+:func:`asal_batch.vision.render.render_radiance`, which keeps values above white.
 
 Units: radiance 1.0 is what the renderer shows as 255; charge is in units of
 the full well (1.0 = saturated).
@@ -29,6 +29,8 @@ import dataclasses
 from typing import Any
 
 import numpy as np
+
+from asal_batch import constants as C
 
 #: Weights from linear RGB to luminance (ITU-R BT.601, what a monochrome CCD
 #: behind no colour filter approximates for a grey-white scene).
@@ -82,9 +84,9 @@ class CCDParams:
 
     gain: float = 0.85
     psf_sigma_px: float = 0.7
-    bloom_px_per_fullwell: float = 20.0
+    bloom_px_per_fullwell: float = C.CCD_BLOOM_PX_PER_FULLWELL
     bloom_step_fullwell: float = 0.1
-    bloom_column_stretch: float = 1.5
+    bloom_column_stretch: float = C.CCD_BLOOM_COLUMN_STRETCH
     full_well_e: float = 20_000.0
     read_noise_e: float = 60.0
     black_level_dn: float = 0.0
@@ -104,7 +106,7 @@ def to_linear_grey(frame: np.ndarray) -> np.ndarray:
 
     Args:
         frame: (H, W, 3) uint8 RGB render, (H, W, 3) float radiance
-            (:func:`asal_batch.render.render_radiance`), or (H, W) grey of either.
+            (:func:`asal_batch.vision.render.render_radiance`), or (H, W) grey of either.
 
     Returns:
         (H, W) float32 grey radiance.

@@ -145,7 +145,7 @@ class PipelineParams:
     max_reproj_px: float = 1.5
     match_margin: float = 2.0
     max_roll_deg: float = 25.0
-    dot_size_range: tuple[float, float] = (0.5, 2.5)
+    dot_size_range: tuple[float, float] = C.PIPELINE_DOT_SIZE_RANGE
     centroid_window_px: int = 2
 
 
@@ -494,7 +494,7 @@ def estimate_pose(image: np.ndarray, lens: str = C.DEFAULT_LENS,
     """Locate the target in one image and estimate its pose.
 
     Args:
-        image: (H, W) uint8 grey image (e.g. :func:`asal_batch.sensing.ccd.expose`)
+        image: (H, W) uint8 grey image (e.g. :func:`asal_batch.vision.ccd.expose`)
             or an (H, W, 3) uint8 RGB render.
         lens: Lens key (sets the camera matrix).
         expected: Candidate targets from the database (each with expected image

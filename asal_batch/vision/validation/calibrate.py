@@ -2,7 +2,7 @@
 
 The batch runs draw pose estimates from :mod:`asal_batch.sensing.noise`; this
 module fits that model's parameters to what the real image pipeline
-(:mod:`asal_batch.sensing.pipeline`) reports on rendered images of the same
+(:mod:`asal_batch.vision.pipeline`) reports on rendered images of the same
 scene, so that the thousands of cheap episodes inherit the pipeline's accuracy
 and failure rates (DESIGN.md: "validation is a comparison of two runs that
 differ only in the sensor").
@@ -10,7 +10,7 @@ differ only in the sensor").
 Data
 ----
 A table (pandas DataFrame), one row per rendered image, with the columns of
-:data:`REQUIRED_COLUMNS` (SI units; :mod:`asal_batch.validate` writes it as
+:data:`REQUIRED_COLUMNS` (SI units; :mod:`asal_batch.vision.validation.validate` writes it as
 ``images.csv``): the true target centre ``p`` and axes ``u, v, n`` in the
 camera frame (OpenCV axes), the light intensity, the lens, the per-dot
 fabrication offsets and mask shift the rendered target carried, whether the
@@ -114,7 +114,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from asal_batch import constants as C
-from asal_batch.sensing import noise as N
+from asal_batch import sensing as N
 from asal_batch.sensing.camera import CameraIntrinsics
 
 #: Dots per target.
@@ -461,7 +461,7 @@ def _one_image(params: N.NoiseModelParams, p, u, v, n, intensity, intr, fab_bias
                dot_alt_offset_gain, dot_scale_gain, dot_shift_gain, use_shape: bool):
     """Moments of one image (camera frame); mirrors ``noise.observe`` term by term."""
     dtype = p.dtype
-    tiny = N._tiny(p)
+    tiny = N.float_tiny(p)
     in_view, cos_view = N.visibility(params, p, u, v, n, intr)
     expo = N.exposure_terms(params, p, u, v, intensity)
     log_e = expo.centre
@@ -706,7 +706,7 @@ def _log_spread_ratios(params: N.NoiseModelParams, mo: Moments, groups: SpreadGr
     mean = mo.mixture_mean()
     var = group_mean(mo.predictive_sigma(params.outlier_scale) ** 2)
     var = var + jnp.maximum(group_mean(mean**2) - group_mean(mean) ** 2, 0.0)
-    return 0.5 * jnp.log(jnp.maximum(var, N._tiny(var))) - groups.log_sd
+    return 0.5 * jnp.log(jnp.maximum(var, N.float_tiny(var))) - groups.log_sd
 
 
 def _spread_of_moments(params: N.NoiseModelParams, mo: Moments, groups: SpreadGroups) -> jnp.ndarray:
@@ -1204,7 +1204,7 @@ def cross_validate_spread_weight(table, weights: Sequence[float], fold_column: s
         learning_rate: Peak learning rate.
         tolerance: A group-axis counts as matched when ``|sd_model /
             sd_pipeline - 1| <= tolerance``; None: the validation's
-            criterion (``asal_batch.validate.SPREAD_TOLERANCE``).
+            criterion (``asal_batch.vision.validation.validate.SPREAD_TOLERANCE``).
         start: Parameters to start from (defaults if None).
         progress: Print a line per fold.
 
@@ -1220,7 +1220,7 @@ def cross_validate_spread_weight(table, weights: Sequence[float], fold_column: s
     import pandas as pd
 
     if tolerance is None:
-        from asal_batch.validate import SPREAD_TOLERANCE as tolerance
+        from asal_batch.vision.validation.validate import SPREAD_TOLERANCE as tolerance
     weights = [float(w) for w in weights]
     if any(w < 0.0 for w in weights):
         raise ValueError(f"spread weights must be >= 0, got {weights}")

@@ -203,7 +203,7 @@ def render_vap_view(plan, install_number: int, out_path: str | None = None, lens
     """
     import mujoco
 
-    from asal_batch.scene import build_install_scene
+    from asal_batch.vision.scene import build_install_scene
 
     scene = build_install_scene(plan, install_number, gravity_scale=gravity_scale, lens=lens,
                                 light_intensity=light_intensity)
@@ -245,7 +245,7 @@ def render_radiance(model, data, headroom: float = 16.0, width: int = C.IMAGE_WI
 
     MuJoCo clamps shading at 1.0 (255), which hides how far a saturated dot is
     over-exposed -- the quantity that sets how far a CCD blooms
-    (:mod:`asal_batch.sensing.ccd`). Shading is linear in the light colours
+    (:mod:`asal_batch.vision.ccd`). Shading is linear in the light colours
     (no material here emits), so the frame is rendered twice, bracketed like
     an HDR exposure (:func:`bracketed_radiance`): as is, and where that clips
     with every light (and the headlight) dimmed, clipped pixels taking a
@@ -408,7 +408,7 @@ def target_geoms(model, node_name: str, strut: int) -> tuple[list[int], int]:
     """Geom ids of a receptacle target's dots (``TARGET_DOTS_IN`` order) and of its mask.
 
     Args:
-        model: Compiled ``mujoco.MjModel`` of an install scene (:mod:`asal_batch.scene`).
+        model: Compiled ``mujoco.MjModel`` of an install scene (:mod:`asal_batch.vision.scene`).
         node_name: The node's name (``truss.node_names[node]``).
         strut: The strut whose receptacle carries the target.
 

@@ -5,8 +5,8 @@ This module runs the same episodes -- the same draws from (seed, point, episode)
 the same controller (:mod:`asal_batch.guidance.procedure`), the same grasp plant --
 with the camera model replaced by what the laboratory did: render what each
 end-effector camera sees (MuJoCo, offscreen), turn it into a CCD frame
-(:mod:`asal_batch.sensing.ccd`) and run the OpenCV pose pipeline
-(:mod:`asal_batch.sensing.pipeline`) on it.
+(:mod:`asal_batch.vision.ccd`) and run the OpenCV pose pipeline
+(:mod:`asal_batch.vision.pipeline`) on it.
 
 One approach tick, for each camera:
 
@@ -20,7 +20,7 @@ One approach tick, for each camera:
    only on the camera-target relative pose, and this keeps one compiled model per
    install. The target's fabrication errors move its dot geoms in the target plane.
 3. The housing lights are set to the image's intensity; the frame is rendered as
-   radiance (bracketed when it saturates, :func:`asal_batch.render.render_radiance`),
+   radiance (bracketed when it saturates, :func:`asal_batch.vision.render.render_radiance`),
    exposed through the CCD model with noise seeded from (seed, point, episode,
    attempt, tick, camera), and processed by the pipeline with the database
    expectations the controller has (nominal targets, seen from the commanded pose).
@@ -56,7 +56,7 @@ import pandas as pd  # noqa: E402
 
 from asal_batch import constants as C  # noqa: E402
 from asal_batch.guidance import procedure as P  # noqa: E402
-from asal_batch.render import (  # noqa: E402
+from asal_batch.vision.render import (  # noqa: E402
     bracketed_radiance,
     displace_target,
     housing_lights,
@@ -65,7 +65,7 @@ from asal_batch.render import (  # noqa: E402
     scale_lights,
     target_geoms,
 )
-from asal_batch.sensing import noise as noise_model  # noqa: E402
+from asal_batch import sensing as noise_model  # noqa: E402
 
 IN = C.INCH
 #: Margin a dot must keep from the image border to count as in view [px]. choice:
@@ -113,7 +113,7 @@ class VisionScene:
     """One install's compiled scene, prepared for rendering at arbitrary poses.
 
     Attributes:
-        scene: The :class:`asal_batch.scene.InstallScene`.
+        scene: The :class:`asal_batch.vision.scene.InstallScene`.
         model: Compiled ``mujoco.MjModel`` (with two world cameras ``vis_l``/``vis_r``).
         data: Its ``mujoco.MjData``.
         cam_ids: World camera ids, left and right.
@@ -171,7 +171,7 @@ def vision_scene(plan, number: int, lens: str, gravity_scale: float, shadows: bo
 def _build_vision_scene(plan, number, lens, gravity_scale, shadows) -> VisionScene:
     import mujoco
 
-    from asal_batch.scene import build_install_scene
+    from asal_batch.vision.scene import build_install_scene
 
     scene = build_install_scene(plan, number, gravity_scale=gravity_scale, lens=lens, finger_joints=False,
                                 obstacle_pairs=False)
@@ -217,7 +217,7 @@ def _quat(rot: np.ndarray) -> np.ndarray:
 
 def _set_fabrication(vs: VisionScene, row, dot_offsets: np.ndarray, mask_shift: np.ndarray) -> None:
     """Put each own target's dots and mask where the episode's fabrication put them
-    (:func:`asal_batch.render.displace_target`)."""
+    (:func:`asal_batch.vision.render.displace_target`)."""
     for s in range(2):
         if vs.own_dots[s] is None:
             continue
@@ -268,8 +268,8 @@ def _sense(vs: VisionScene, cfg, row, st, tp, cams, own_true, rng, width, height
     """Render both cameras, run the pipeline, and pack the result as the controller's input."""
     import mujoco
 
-    from asal_batch.sensing import ccd
-    from asal_batch.sensing import pipeline as PL
+    from asal_batch.vision import ccd
+    from asal_batch.vision import pipeline as PL
 
     m, d = vs.model, vs.data
     lens = vs.scene.lens
@@ -490,7 +490,7 @@ def write_replay(records: list, out_dir: str | os.PathLike, fps: float = 2.0) ->
     import cv2
     from PIL import Image
 
-    from asal_batch.sensing import pipeline as PL
+    from asal_batch.vision import pipeline as PL
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -596,7 +596,7 @@ def matched_comparison(out_dir, quick: bool = False, seed: int = 0, cfg=None, pl
 
     from asal_batch.episode import EpisodeConfig
     from asal_batch.runner import VISION_GRASP_BATCH, Runner, run_episodes
-    from asal_batch.study.report import markdown_table
+    from asal_batch.tables import markdown_table
     from asal_batch.study.summary import wilson_interval
     from asal_batch.truss.script import load_plan
 

@@ -63,7 +63,7 @@ def mjcf_dir() -> Path:
     ``ASAL_BATCH_MJCF`` overrides it (for an installed, non-editable package).
     """
     env = os.environ.get("ASAL_BATCH_MJCF")
-    path = Path(env) if env else Path(__file__).resolve().parents[1] / "mjcf"
+    path = Path(env) if env else Path(__file__).resolve().parents[2] / "mjcf"
     if not (path / "end_effector.xml").is_file():
         raise FileNotFoundError(f"MJCF parts not found in {path}; set ASAL_BATCH_MJCF to the repository's mjcf/ folder")
     return path

@@ -63,7 +63,7 @@ def run_replay(args: argparse.Namespace) -> int:
     # MJX prints "Failed to import warp" on stdout; stdout is for the result.
     with contextlib.redirect_stdout(sys.stderr):
         from asal_batch import runner as R
-        from asal_batch import vision_episode as V
+        from asal_batch.vision import sensor as V
 
     runner = R.Runner(plan)
     rows, eps = np.array([install - 1], np.int32), np.array([args.episode], np.int32)

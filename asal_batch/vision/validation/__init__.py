@@ -1,0 +1,1 @@
+"""Rendered images against the statistical camera model, and its calibration with optax."""
