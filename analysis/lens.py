@@ -18,6 +18,8 @@ from __future__ import annotations
 import _common as C
 import numpy as np
 
+from asal_batch import constants as K
+
 LENS = "lens"
 
 
@@ -56,7 +58,7 @@ def main(argv=None) -> int:
             if not len(err):
                 continue
             exceed = 1.0 - np.arange(1, len(err) + 1) / len(err)
-            ls = "-" if point[LENS] == "12mm" else "--"
+            ls = "-" if point[LENS] == K.DEFAULT_LENS else "--"
             ax.step(err, np.maximum(exceed, 0.5 / len(err)), where="post", ls=ls, label=label(point))
         ax.axvline(C.PAPER_MARGIN_IN[axis], color="k", lw=1, ls=":", label=f"margin {C.PAPER_MARGIN_IN[axis]} in")
         ax.set_yscale("log")

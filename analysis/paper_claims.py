@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 
 import asal_batch  # noqa: F401  (sets MUJOCO_GL before MuJoCo loads)
+from asal_batch import constants as K
 from asal_batch.episode import EpisodeConfig
 from asal_batch.runner import Runner, run_episodes
 from asal_batch.truss.script import load_plan
@@ -21,7 +22,7 @@ from asal_batch.truss.script import load_plan
 CASES = {
     "baseline": {},
     "fixed lighting": {"lighting": "fixed"},
-    **{f"Y margin {m} in": {"capture_margin_y_in": m} for m in (0.02, 0.05, 0.1, 0.25, 0.5)},
+    **{f"Y margin {m} in": {"capture_margin_y_in": m} for m in K.PAPER_CLAIMS_Y_MARGINS_IN},
     "tracking approach": {"approach": "tracking"},
 }
 
@@ -32,11 +33,12 @@ def report(name, df) -> None:
     print(f"== {name}: {len(df)} episodes, success {df.success.mean():.4f}")
     print("   failures:", df.failure.value_counts().to_dict())
     within = {a: round(float(df[f"within_{a}"].sum() / images), 5) for a in "xyz"}
-    print(f"   estimates within +/-0.25 in: {within} of {images}; "
-          f"angles > 5 deg off: {df.angle_off_5deg.sum() / images:.3f}")
+    print(f"   estimates within +/-{K.POSE_ACCURACY_IN:g} in: {within} of {images}; "
+          f"angles > {K.ANGLE_ESTIMATE_BAD_DEG:g} deg off: {df.angle_off_5deg.sum() / images:.3f}")
     print(f"   second target needed search: {df.needed_search.sum()}, found: {df.search_found.sum()}")
-    print(f"   identification failures: {df.id_fail_below_8in.sum()} below 8 in, "
-          f"{df.id_fail_above_8in.sum()} at 8 in or more (of {df.in_view.sum()} in-view images)")
+    near = f"{K.ID_FAIL_NEAR_RANGE_IN:g} in"
+    print(f"   identification failures: {df.id_fail_below_8in.sum()} below {near}, "
+          f"{df.id_fail_above_8in.sum()} at {near} or more (of {df.in_view.sum()} in-view images)")
     inter = {c.removeprefix("interventions_"): int(df[c].sum()) for c in df.columns if c.startswith("interventions_")}
     print(f"   interventions: {inter}; mean robot time {df.robot_time_s.mean():.1f} s")
 
@@ -48,9 +50,9 @@ def main() -> None:
     args = ap.parse_args()
     plan = load_plan()
     runner = Runner(plan)
-    batch = 102 * args.episodes
+    batch = K.N_STRUTS * args.episodes
     for name, changes in CASES.items():
-        df = run_episodes(plan, EpisodeConfig(**changes), range(1, 103), args.episodes, seed=args.seed,
+        df = run_episodes(plan, EpisodeConfig(**changes), range(1, K.N_STRUTS + 1), args.episodes, seed=args.seed,
                           batch_size=min(batch, 1024), runner=runner)
         report(name, df)
 

@@ -3,8 +3,9 @@
 import os as _os
 import sys as _sys
 
-# Headless offscreen rendering goes through EGL unless the user picked a backend;
-# MuJoCo reads MUJOCO_GL when it is first imported, so it is set here, first.
+# Headless offscreen rendering goes through EGL unless the user picked a backend.
+# MuJoCo reads MUJOCO_GL when it is first imported, and every module that imports
+# it is inside this package, so this is the one place the default is set.
 if _sys.platform.startswith("linux") and not _os.environ.get("DISPLAY"):
     _os.environ.setdefault("MUJOCO_GL", "egl")
 

@@ -3,8 +3,8 @@
 Values are SI (metres, radians, kilograms, newtons) unless the name ends in
 ``_IN`` (inches) or ``_DEG`` (degrees). Each entry says where it comes from:
 
-* ``paper §N``  -- the number is printed in section N of the defining paper
-  (`shared/paper/vision-guided-strut-installation.txt`), see `shared/FACTS.md`.
+* ``paper §N``  -- the number is printed in section N of the defining paper,
+  *Vision-guided strut installation* (NASA Langley, 1996).
 * ``choice``    -- the paper is silent; the value is ours, chosen to be
   physically plausible for the 1996 ASAL hardware, and the reason is given.
 
@@ -29,16 +29,17 @@ def inches(x_m: float) -> float:
 
 
 # ---------------------------------------------------------------------------
-# Truss geometry (paper §1.2 and FACTS.md "Structure")
+# Truss geometry (paper §1.2; the strut length and layout are choices)
 # ---------------------------------------------------------------------------
-#: Strut length, node centre to node centre [m]. choice (FACTS.md): other Langley
-#: reports give 2 m struts for the 102-strut, 8 m truss.
+#: Strut length, node centre to node centre [m]. choice: other Langley reports
+#: give 2 m struts for the 102-strut, 8 m truss.
 STRUT_LENGTH = 2.0
-#: Rings of the hexagonal top layer (19 nodes). choice (FACTS.md).
+#: Rings of the hexagonal top layer (19 nodes). choice: with 12 bottom nodes it
+#: gives the paper's 102 struts.
 TOP_RINGS = 2
 #: Truss depth between top and bottom layer: regular tetrahedra, L*sqrt(2/3).
 TRUSS_DEPTH = STRUT_LENGTH * math.sqrt(2.0 / 3.0)
-#: Number of struts and nodes of the planar truss (paper §1.2; FACTS.md).
+#: Number of struts (paper §1.2) and nodes (choice, from the layout) of the planar truss.
 N_STRUTS = 102
 N_NODES = 31
 #: Truss diameter across the hexagon's corners [m] (paper §1.2: 8 m).
@@ -145,6 +146,38 @@ ROOM_LIGHT_DIFFUSE = 0.05
 ROOM_LIGHT_AMBIENT = 0.02
 
 # ---------------------------------------------------------------------------
+# End-effector body, wrist and collision proxies (choices; mjcf/end_effector.xml)
+# ---------------------------------------------------------------------------
+#: End-effector mass [kg], its inertia about the tool X (roll) and Z axes and about
+#: the tool Y axis (along the beam) [kg m^2]. choice: a 20 kg beam 1.78 m long,
+#: about m L^2 / 12 across it; the roll inertia is what the compliant wrist swings.
+EE_MASS = 20.0
+EE_ROLL_INERTIA = 5.4
+EE_AXIAL_INERTIA = 0.05
+#: Wrist roll stiffness of robot plus end-effector [N m/rad]. choice: a 20 N pull
+#: on a receptacle 0.89 m from the centre rolls the wrist by about 0.5 deg, the
+#: kind of twist the paper's §5.2 relieves with force-torque feedback.
+EE_ROLL_STIFFNESS = 2000.0
+#: Wrist force-torque sensor reference point behind the tool origin along -X [m]:
+#: the wrist flange, 6 in behind the tool frame. choice.
+WRIST_FT_SETBACK = 0.1524
+#: Main beam between the finger pairs, a box in the tool frame [m]: its centre
+#: along X, half length along Y and half height along Z (3 in deep along X, 2 in
+#: high). choice.
+EE_BEAM_CENTRE_X = -0.060325
+EE_BEAM_HALF_LENGTH = 0.8826
+EE_BEAM_HALF_HEIGHT = 0.0254
+#: The beam's collision proxy: two capsules with the beam's half height as radius,
+#: side by side along X at +/- this offset from its centre, which hug the 3 in deep
+#: box within its rounded edges [m].
+EE_BEAM_PROXY_OFFSET_X = 0.0127
+#: Each camera housing's collision proxy [m]: one capsule along X between these two
+#: X coordinates, at the camera's Y and height, with this radius (the housing is a
+#: 1.5 x 2 x 1 in box centred 1.5 in behind the tool origin).
+EE_HOUSING_PROXY_X = (-0.0508, -0.0254)
+EE_HOUSING_PROXY_RADIUS = 0.0127
+
+# ---------------------------------------------------------------------------
 # Vision target (paper §1.2, fig. 10, fig. 23; the pattern is our design)
 # ---------------------------------------------------------------------------
 #: Target plate (aluminium backing with black mask rolled over it) [in]: width along
@@ -209,6 +242,40 @@ CAMERA_Y = END_EFFECTOR_LENGTH / 2.0 + (RECEPTACLE_GROOVE_OFFSET - TARGET_CENTRE
 DIRECT_SEPARATION_TOLERANCE_IN = 0.25
 
 # ---------------------------------------------------------------------------
+# Controller and study-limit choices (paper §3, §6, §7, §9 name the behaviour only)
+# ---------------------------------------------------------------------------
+#: Range closed per image in the tracking approach (paper §9) [in]. choice: images
+#: at video rate while the robot moves; 0.5 in keeps the approach's tick budget.
+TRACKING_STEP_IN = 0.5
+#: Error of the operator's graphic overlay on the digitised image (paper §6), per
+#: axis [in]. choice.
+OPERATOR_OVERLAY_SIGMA_IN = 0.05
+#: Extent of the cross-fire beam's "receptacle present" reading along the strut
+#: axis (tool Y) [in]: the receptacle body blocks the beam while its groove centre
+#: is within this distance of it. choice.
+CROSSFIRE_REACH_Y_IN = 1.0
+#: Tool ranges over which the camera-aiming pitch is tabulated for JAX [in].
+#: choice: beyond pose E (5.75 in) and the largest VAP range (16 in) on both sides.
+AIM_TABLE_RANGE_IN = (2.0, 20.0)
+#: Estimator statistics of the approach (outcome columns, not decisions): a position
+#: estimate is "within" at this per-axis error [in] (paper §3: the measured
+#: translational accuracy, +/-0.25 in), an angle estimate "bad" beyond this error
+#: [deg] (paper §3: about 5 deg of yaw and roll are expected), and identification
+#: failures count as "near" below this range [in] (choice).
+POSE_ACCURACY_IN = 0.25
+ANGLE_ESTIMATE_BAD_DEG = 5.0
+ID_FAIL_NEAR_RANGE_IN = 8.0
+#: Largest gravity scale a study may set [g]. choice: the deflection model is linear
+#: and its sag grows with the scale; beyond a few g the partly built truss would be
+#: far outside the capture zones anyway (the deflection study sweeps 0 to 1.5 g).
+GRAVITY_SCALE_MAX = 5.0
+#: Allowed VAP ranges [in]. choice: from one incremental step beyond pose E (5.75 in)
+#: to the range from which the tracking approach (0.5 in per image) plus a full
+#: target search still fits the controller's tick budget
+#: (``asal_batch.guidance.approach.APPROACH_TICKS``).
+VAP_RANGE_LIMITS_IN = (7.75, 16.0)
+
+# ---------------------------------------------------------------------------
 # Structural properties for the gravity-deflection model (all choices)
 # ---------------------------------------------------------------------------
 #: Strut tube: graphite-epoxy, as in the Langley ASAL struts. choice: outer
@@ -224,6 +291,23 @@ NODE_MASS = 0.8
 #: Mass of one receptacle with its target [kg]; every node carries all of its
 #: receptacles from the start (they are part of the node). choice.
 RECEPTACLE_MASS = 0.12
+#: Mass of a receptacle's node with all its receptacles as the grasp-phase plant's
+#: pivot mass, one value for every install [kg]: it sets the pivot hinges' inertia
+#: (mass x arm^2), the slide's mass and, where a joint is soft enough to need no
+#: armature, its damping. choice: just above the heaviest node of the truss
+#: (``NODE_MASS`` + 9 ``RECEPTACLE_MASS`` = 1.88 kg); the deflection model and the
+#: rendered scene use each node's own mass.
+PIVOT_NODE_MASS = 2.0
+#: Stiffness standing for a rigidly held receptacle (a base node) in the grasp
+#: plant [N m/rad for the hinges, N/m for the slide]. choice: far stiffer than any
+#: pivot the frame model gives.
+RIGID_STIFFNESS = 1.0e6
+#: Arm of the stiff pivot that stands for a rigidly held receptacle's support [m]:
+#: the pivot sits this far behind the groove, along the receptacle axis. choice.
+RIGID_PIVOT_ARM = 0.5
+#: Placeholder for a receptacle with no far-side twin on its node: its target is put
+#: this far along the install frame's Z, out of every camera's view [m]. choice.
+ABSENT_TARGET_HEIGHT = 10.0
 
 
 def strut_section() -> dict[str, float]:
@@ -268,3 +352,8 @@ def fovy_deg(lens: str = DEFAULT_LENS) -> float:
     if lens not in LENS_FOCAL_MM:
         raise ValueError(f"unknown lens {lens!r}; allowed: {sorted(LENS_FOCAL_MM)}")
     return 2.0 * math.degrees(math.atan(CCD_HEIGHT_MM / 2.0 / LENS_FOCAL_MM[lens]))
+
+
+#: Y capture margins [in] that ``analysis/paper_claims.py`` runs besides the paper's
+#: (+/-0.25 in, §3). choice: from a tenth of it, where capture fails, to twice it.
+PAPER_CLAIMS_Y_MARGINS_IN = (0.02, 0.05, 0.1, 0.25, 0.5)

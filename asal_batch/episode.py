@@ -34,16 +34,6 @@ SCENARIO_CODE = {Scenario.SINGLE: 0, Scenario.DIRECT: 1, Scenario.GREATER: 2, Sc
 SCENARIO_NAMES = ("single", "direct", "greater", "less")
 #: Obstacle capsules kept per install (the pre-installed struts at both nodes).
 MAX_OBSTACLES = 12
-#: Largest gravity scale [g]. choice: the deflection model is linear and its sag
-#: grows with the scale; beyond a few g the partly built truss would be far outside
-#: the capture zones anyway (the deflection study sweeps 0 to 1.5 g).
-GRAVITY_SCALE_MAX = 5.0
-#: Allowed VAP ranges [in]. choice: from one incremental step beyond pose E (5.75 in)
-#: to the range from which the tracking approach (0.5 in per image) plus a full
-#: target search still fits the controller's tick budget (procedure.APPROACH_TICKS).
-VAP_RANGE_LIMITS_IN = (7.75, 16.0)
-#: Stiffness standing for a rigidly held receptacle (a base node) [N m/rad or N/m].
-RIGID_STIFFNESS = 1.0e6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,7 +68,7 @@ class EpisodeConfig:
     robot_move_sigma: float = 0.005 * IN  # choice: repeatability, fresh each move
     vap_arrival_sigma: float = 0.1 * IN  # choice: end of the planned gross motion, per axis
     vap_arrival_rot_sigma_deg: float = 0.1  # choice: its orientation error, per axis
-    ee_roll_stiffness: float = 2000.0  # choice (asal_batch.vision.scene.EE_ROLL_STIFFNESS)
+    ee_roll_stiffness: float = C.EE_ROLL_STIFFNESS  # choice (asal_batch.constants.EE_ROLL_STIFFNESS)
     ee_roll_stiffness_spread: float = 0.1  # choice: relative spread per episode
     # --- procedure -----------------------------------------------------------------
     approach: str = "incremental"  # paper §5.1; "tracking" is the §9 proposal
@@ -175,10 +165,10 @@ def _check_config(cfg: EpisodeConfig) -> None:
                  "capture_margin_z_in", "search_roll_step_deg", "search_yaw_step_deg"):
         if getattr(cfg, name) <= 0:
             raise ValueError(f"{name} = {getattr(cfg, name)!r} must be > 0")
-    if cfg.gravity_scale > GRAVITY_SCALE_MAX:
-        raise ValueError(f"gravity_scale = {cfg.gravity_scale!r} must be at most {GRAVITY_SCALE_MAX} g "
+    if cfg.gravity_scale > C.GRAVITY_SCALE_MAX:
+        raise ValueError(f"gravity_scale = {cfg.gravity_scale!r} must be at most {C.GRAVITY_SCALE_MAX} g "
                          "(the frame model is linear; 0 is orbit, 1 the laboratory)")
-    lo, hi = VAP_RANGE_LIMITS_IN
+    lo, hi = C.VAP_RANGE_LIMITS_IN
     if not lo <= cfg.vap_range_in <= hi:
         raise ValueError(f"vap_range_in = {cfg.vap_range_in!r} must be from {lo} to {hi} in (pose E is "
                          f"{C.POSE_E_RANGE_IN} in; the approach tick budget ends the range at {hi} in)")
@@ -213,93 +203,119 @@ class InstallTable(NamedTuple):
     number: np.ndarray  # (n,) install numbers
 
 
+def _far_side_target(truss, ins, node: int, rec, loc, rot):
+    """The target of the receptacle on the far side of the node (paper §7, fig. 17).
+
+    Returns:
+        ``(target, ok)``: its centre, u, v and normal in the install frame, and
+        whether such a receptacle exists and faces the robot (a placeholder out of
+        view when none exists).
+    """
+    best, best_dot = None, -0.5
+    for other in truss.struts_at(node):
+        if other == ins.strut:
+            continue
+        r2 = truss.receptacle(other, node)
+        d = float(np.dot(r2.axis, rec.axis))
+        if d < best_dot:
+            best, best_dot = r2, d
+    if best is None:
+        return [np.array([0.0, 0.0, C.ABSENT_TARGET_HEIGHT]), np.eye(3)[1], np.eye(3)[2], -np.eye(3)[0]], False
+    # Mounted like ours: facing this install's approach if its own frame agrees.
+    normal = best.target_normal @ rot
+    return [loc(best.target_centre), best.target_u @ rot, best.target_v @ rot, normal], normal[0] < -0.5
+
+
+def _rigid_pivot(groove: np.ndarray, axis: np.ndarray):
+    """A rigidly held receptacle (a base node): a stiff short pivot just behind the groove.
+
+    Returns:
+        ``(pivot, axes)``: the pivot position and its two hinge axes and arm direction.
+    """
+    pivot = groove - C.RIGID_PIVOT_ARM * axis
+    axes = np.array([np.cross(axis, [0.0, 0.0, 1.0]) / max(np.linalg.norm(np.cross(axis, [0, 0, 1.0])), 1e-9),
+                     np.zeros(3), axis])
+    axes[1] = np.cross(axes[0], axis)
+    return pivot, axes
+
+
+def _obstacles(truss, ins, loc):
+    """Capsule end points (install frame) of the pre-installed struts at both nodes,
+    between their joint faces and at their sagged node positions, and which are set."""
+    obst = np.zeros((MAX_OBSTACLES, 2, 3))
+    ook = np.zeros(MAX_OBSTACLES, bool)
+    arms = set()
+    if ins.movable_node is not None:
+        # The movable receptacle's own supporting strut moves with it: not an obstacle.
+        for sid in ins.preinstalled:
+            st = truss.struts[sid]
+            if ins.movable_node in (st.node_a, st.node_b):
+                arms.add(sid)
+    kept = [sid for sid in ins.preinstalled if sid not in arms][:MAX_OBSTACLES]
+    for j, sid in enumerate(kept):
+        st = truss.struts[sid]
+        pa = truss.node_pos[st.node_a] + ins.deflection.nodes_gravity[st.node_a, :3]
+        pb = truss.node_pos[st.node_b] + ins.deflection.nodes_gravity[st.node_b, :3]
+        d = (pb - pa) / np.linalg.norm(pb - pa)
+        obst[j] = [loc(pa + C.RECEPTACLE_JOINT_OFFSET * d), loc(pb - C.RECEPTACLE_JOINT_OFFSET * d)]
+        ook[j] = True
+    return obst, ook
+
+
+def _install_row(truss, ins) -> dict:
+    """One install's row of the :class:`InstallTable` (numpy values by field)."""
+    origin, rot, left, right = truss.insertion_frame(ins.strut)
+
+    def loc(p):
+        return (np.asarray(p) - origin) @ rot
+
+    has = np.array([left in ins.receptacle_nodes, right in ins.receptacle_nodes])
+    groove = np.zeros((2, 3))
+    axis = np.zeros((2, 3))
+    target = np.zeros((2, 4, 3))
+    opp = np.zeros((2, 4, 3))
+    opp_ok = np.zeros(2, bool)
+    grav = np.zeros((2, 3))
+    gravt = np.zeros((2, 3))
+    infl = np.zeros((2, 3, truss.n_struts))
+    pivot = np.zeros((2, 3))
+    paxes = np.tile(np.eye(3), (2, 1, 1))
+    stiff = np.full((2, 3), C.RIGID_STIFFNESS)
+    for s, node in enumerate((left, right)):
+        rec = truss.receptacle(ins.strut, node)
+        groove[s] = loc(rec.groove_centre)
+        axis[s] = rec.axis @ rot
+        target[s] = [loc(rec.target_centre), rec.target_u @ rot, rec.target_v @ rot, rec.target_normal @ rot]
+        opp[s], opp_ok[s] = _far_side_target(truss, ins, node, rec, loc, rot)
+        if not has[s]:
+            continue
+        k = ins.receptacle_nodes.index(node)
+        grav[s] = ins.deflection.gravity[k] @ rot
+        gravt[s] = ins.deflection.target_gravity[k] @ rot
+        infl[s] = np.einsum("ij,ik->jk", rot, ins.deflection.influence[k])
+        pc = pivot_compliance(truss, ins, k)
+        if pc is not None:
+            pivot[s] = loc(pc.pivot)
+            paxes[s] = pc.axes @ rot
+            stiff[s] = np.minimum(pc.stiffness, C.RIGID_STIFFNESS)
+        else:
+            pivot[s], paxes[s] = _rigid_pivot(groove[s], axis[s])
+    obst, ook = _obstacles(truss, ins, loc)
+    return dict(scenario=SCENARIO_CODE[ins.scenario], has_rec=has,
+                movable=-1 if ins.movable_node is None else (0 if ins.movable_node == left else 1),
+                groove=groove, rec_axis=axis, target=target, opposite=opp, opposite_ok=opp_ok, grav=grav,
+                grav_target=gravt, influence=infl, pivot=pivot, pivot_axes=paxes, stiffness=stiff,
+                obstacles=obst, obstacle_ok=ook, vap=truss.local_pose(ins.strut, ins.vap_pose),
+                number=ins.number)
+
+
 def build_install_table(plan: AssemblyPlan) -> InstallTable:
     """Stack the geometry the batch runs need for every install of a plan."""
-    truss = plan.truss
-    n = len(plan)
     rows = {k: [] for k in InstallTable._fields}
     for ins in plan.installs:
-        origin, rot, left, right = truss.insertion_frame(ins.strut)
-
-        def loc(p):
-            return (np.asarray(p) - origin) @ rot
-
-        has = np.array([left in ins.receptacle_nodes, right in ins.receptacle_nodes])
-        groove = np.zeros((2, 3))
-        axis = np.zeros((2, 3))
-        target = np.zeros((2, 4, 3))
-        opp = np.zeros((2, 4, 3))
-        opp_ok = np.zeros(2, bool)
-        grav = np.zeros((2, 3))
-        gravt = np.zeros((2, 3))
-        infl = np.zeros((2, 3, truss.n_struts))
-        pivot = np.zeros((2, 3))
-        paxes = np.tile(np.eye(3), (2, 1, 1))
-        stiff = np.full((2, 3), RIGID_STIFFNESS)
-        for s, node in enumerate((left, right)):
-            rec = truss.receptacle(ins.strut, node)
-            groove[s] = loc(rec.groove_centre)
-            axis[s] = rec.axis @ rot
-            target[s] = [loc(rec.target_centre), rec.target_u @ rot, rec.target_v @ rot, rec.target_normal @ rot]
-            # The receptacle on the far side of the node (paper §7, fig. 17).
-            best, best_dot = None, -0.5
-            for other in truss.struts_at(node):
-                if other == ins.strut:
-                    continue
-                r2 = truss.receptacle(other, node)
-                d = float(np.dot(r2.axis, rec.axis))
-                if d < best_dot:
-                    best, best_dot = r2, d
-            if best is not None:
-                # Mounted like ours: facing this install's approach if its own frame agrees.
-                normal = best.target_normal @ rot
-                opp[s] = [loc(best.target_centre), best.target_u @ rot, best.target_v @ rot, normal]
-                opp_ok[s] = normal[0] < -0.5
-            else:
-                opp[s] = [np.array([0.0, 0.0, 10.0]), np.eye(3)[1], np.eye(3)[2], -np.eye(3)[0]]
-            if not has[s]:
-                continue
-            k = ins.receptacle_nodes.index(node)
-            grav[s] = ins.deflection.gravity[k] @ rot
-            gravt[s] = ins.deflection.target_gravity[k] @ rot
-            infl[s] = np.einsum("ij,ik->jk", rot, ins.deflection.influence[k])
-            pc = pivot_compliance(truss, ins, k)
-            if pc is not None:
-                pivot[s] = loc(pc.pivot)
-                paxes[s] = pc.axes @ rot
-                stiff[s] = np.minimum(pc.stiffness, RIGID_STIFFNESS)
-            else:
-                # Rigidly held (a base node): a stiff short pivot just behind the groove.
-                pivot[s] = groove[s] - 0.5 * axis[s]
-                paxes[s] = [np.cross(axis[s], [0.0, 0.0, 1.0]) / max(np.linalg.norm(np.cross(axis[s], [0, 0, 1.0])), 1e-9),
-                            np.zeros(3), axis[s]]
-                paxes[s, 1] = np.cross(paxes[s, 0], axis[s])
-        obst = np.zeros((MAX_OBSTACLES, 2, 3))
-        ook = np.zeros(MAX_OBSTACLES, bool)
-        arms = set()
-        if ins.movable_node is not None:
-            # The movable receptacle's own supporting strut moves with it: not an obstacle.
-            for sid in ins.preinstalled:
-                st = truss.struts[sid]
-                if ins.movable_node in (st.node_a, st.node_b):
-                    arms.add(sid)
-        kept = [sid for sid in ins.preinstalled if sid not in arms][:MAX_OBSTACLES]
-        for j, sid in enumerate(kept):
-            st = truss.struts[sid]
-            pa = truss.node_pos[st.node_a] + ins.deflection.nodes_gravity[st.node_a, :3]
-            pb = truss.node_pos[st.node_b] + ins.deflection.nodes_gravity[st.node_b, :3]
-            d = (pb - pa) / np.linalg.norm(pb - pa)
-            obst[j] = [loc(pa + C.RECEPTACLE_JOINT_OFFSET * d), loc(pb - C.RECEPTACLE_JOINT_OFFSET * d)]
-            ook[j] = True
-        vals = dict(scenario=SCENARIO_CODE[ins.scenario], has_rec=has,
-                    movable=-1 if ins.movable_node is None else (0 if ins.movable_node == left else 1),
-                    groove=groove, rec_axis=axis, target=target, opposite=opp, opposite_ok=opp_ok, grav=grav,
-                    grav_target=gravt, influence=infl, pivot=pivot, pivot_axes=paxes, stiffness=stiff,
-                    obstacles=obst, obstacle_ok=ook, vap=truss.local_pose(ins.strut, ins.vap_pose),
-                    number=ins.number)
-        for k, v in vals.items():
+        for k, v in _install_row(plan.truss, ins).items():
             rows[k].append(v)
-    assert n == len(rows["number"])
+    assert len(plan) == len(rows["number"])
     return InstallTable(**{k: np.asarray(v) for k, v in rows.items()})
 
 
@@ -317,7 +333,7 @@ class EpisodeParams(NamedTuple):
             axis (column 0, checked against the 2 deg joint tolerance) and a
             second component kept for the vision-validation scenes.
         fab_bias: Target fabrication bias in target coordinates (2, 3) [m]: the
-            mean dot offset plus the mask shift (:func:`noise.fabrication_terms`).
+            mean dot offset plus the mask shift (:func:`asal_batch.sensing.fabrication_terms`).
         fab_shape: What the dot scatter does to a planar pose beyond the shift,
             (2, 3): pattern scale, anisotropy and residual (``fabrication_terms``).
         dot_offsets: Each dot's placement error in (u, v), (2, 5, 2) [m].
@@ -387,7 +403,7 @@ def sample_episode(cfg: EpisodeConfig, table, key, install, episode) -> EpisodeP
     tilt = jnp.deg2rad(cfg.receptacle_axis_sigma_deg) * normal(ks[3], (2, 2))
     n_dots = len(C.TARGET_DOTS_IN)
     # Each dot off its place (hand-laid tape, §3) and the whole mask shifted (§7): what a
-    # planar pose estimate makes of them is a shift plus shape terms (noise.fabrication_terms).
+    # planar pose estimate makes of them is a shift plus shape terms (sensing.fabrication_terms).
     dots = cfg.dot_position_sigma_in * IN * normal(ks[4], (2, n_dots, 2))
     mask = cfg.mask_shift_sigma_in * IN * normal(ks[5], (2, 2))
     fab_bias, fab_shape = fabrication_terms(dots, mask)

@@ -1,15 +1,22 @@
 """Run batches of installation episodes and collect one outcome row per episode.
 
 Flow of one batch: sample the episode parameters (jit) -> approach and search
-(jit, exact kinematics) -> per-episode physics fields (host, numpy) -> grasp
-sequences with physics (one jit around the whole batch for MJX; the C engine for
-the native plant) -> outcome rows. Batches have a fixed size (the last one is
-padded), so a study compiles once per batch shape.
+through the batch's camera sensor (by default the statistical model, jitted with
+exact kinematics) -> per-episode physics fields (host, numpy) -> grasp sequences
+with physics (one jit around the whole batch for MJX; the C engine for the native
+plant) -> outcome rows. Batches have a fixed size (the last one is padded), so a
+study compiles once per batch shape.
+
+The camera sensor is an object with the small :class:`Sensor` interface: the
+statistical :class:`NoiseSensor` here, or the rendered sensor of
+:mod:`asal_batch.vision.sensor`, which plugs in from outside (this module
+imports nothing from :mod:`asal_batch.vision`).
 """
 
 from __future__ import annotations
 
 import functools
+from typing import Protocol
 
 import jax
 import jax.numpy as jnp
@@ -17,24 +24,26 @@ import numpy as np
 import pandas as pd
 
 from asal_batch import constants as C
-from asal_batch.episode import SCENARIO_NAMES, EpisodeConfig, build_install_table, sample_batch
+from asal_batch.episode import SCENARIO_NAMES, EpisodeConfig, EpisodeParams, build_install_table, sample_batch
 from asal_batch.guidance import procedure as P
 from asal_batch.plants import batch_model as bm
 from asal_batch.plants import grasp as G
 from asal_batch.sensing import NoiseModelParams
 
 IN = C.INCH
-#: Camera sensors: the statistical model of the batch runs, and rendered images.
-SENSORS = ("noise", "vision")
-#: Grasp batch size of the rendered path (its episodes are padded to a multiple).
-#: choice: 16, the native-plant batch of tests/test_episodes.py, so a test session compiles it once.
-VISION_GRASP_BATCH = 16
 
 
 @functools.lru_cache(maxsize=1)
-def _compiled():
-    """The jitted batch functions. Configuration and camera-model parameters are
-    traced arguments, so they compile once per batch shape for every study point."""
+def batch_functions() -> dict:
+    """The jitted batch functions, compiled once per process and batch shape.
+
+    Configuration and camera-model parameters are traced arguments, so every
+    study point of a batch shape shares one compile.
+
+    Returns:
+        ``{"sample": ..., "approach": ..., "grasp_mjx": ...}``, jitted callables
+        (their ``_cache_size()`` counts the compiles).
+    """
 
     def approach_batch(table, knobs, nparams, params):
         def one(p):
@@ -51,6 +60,58 @@ def _compiled():
     }
 
 
+class Sensor(Protocol):
+    """A camera sensor: what the controller sees during a batch's approach and search.
+
+    Attributes:
+        retries_subset: An operator retry re-runs only the aborted episodes (True:
+            a sensor whose cost grows with the episodes it runs) or the whole
+            batch (False: a jitted batch keeps its one compile).
+        grasp_batch: The grasp batch after this sensor's approach is padded to a
+            multiple of this size (one grasp compile for every batch and retry
+            subset); None: the batch goes to the grasp as it is.
+    """
+
+    retries_subset: bool
+    grasp_batch: int | None
+
+    def approach(self, runner: Runner, cfg: EpisodeConfig, params: EpisodeParams, seed: int, point: int,
+                 attempt: int) -> P.ApproachState:
+        """Approach and search of a batch of episodes.
+
+        Args:
+            runner: The :class:`Runner` (install table, camera-model parameters, plan).
+            cfg: Study-point configuration.
+            params: Batched episode parameters.
+            seed: Study seed.
+            point: Study point index.
+            attempt: Attempt number (0 first; a retry draws fresh sensor noise).
+
+        Returns:
+            The batched final :class:`~asal_batch.guidance.procedure.ApproachState`.
+        """
+        ...
+
+
+class NoiseSensor:
+    """The statistical camera model (:mod:`asal_batch.sensing`), jitted over the whole batch."""
+
+    retries_subset = False
+    grasp_batch = None
+
+    def approach(self, runner: Runner, cfg: EpisodeConfig, params: EpisodeParams, seed: int, point: int,
+                 attempt: int = 0) -> P.ApproachState:
+        """See :meth:`Sensor.approach` (the noise draws come from the episode keys in ``params``)."""
+        return batch_functions()["approach"](runner.table, cfg.knobs(), runner.noise_params, params)
+
+
+#: The default sensor of :meth:`Runner.run_batch`.
+NOISE_SENSOR = NoiseSensor()
+#: Columns a retry adds to the aborted attempt's values (robot time also gets the return to the VAP).
+RETRY_CARRIED_COLUMNS = ("interventions_confirm", "interventions_manual_id", "interventions_assist",
+                         "interventions_abort", "search_steps", "approach_steps", "robot_time_s")
+
+
 class Runner:
     """Runs episodes of one assembly plan (the install table is built once)."""
 
@@ -64,9 +125,24 @@ class Runner:
         self.table = jax.tree.map(jnp.asarray, self.table_np)
         self.noise_params = noise_params or NoiseModelParams()
 
+    def sample(self, cfg: EpisodeConfig, installs: np.ndarray, episodes: np.ndarray, seed: int,
+               point: int = 0) -> EpisodeParams:
+        """The episodes' drawn parameters (jitted), fixed by (seed, point, episode).
+
+        Args:
+            cfg: Study-point configuration.
+            installs: Install-table rows, one per episode (int32).
+            episodes: Episode indices (int32).
+            seed: Study seed.
+            point: Study point index.
+
+        Returns:
+            Batched :class:`~asal_batch.episode.EpisodeParams`.
+        """
+        return batch_functions()["sample"](self.table, cfg.knobs(), seed, point, installs, episodes)
+
     def run_batch(self, cfg: EpisodeConfig, installs: np.ndarray, episodes: np.ndarray, seed: int,
-                  point: int = 0, backend: str = "mjx", sensor: str = "noise",
-                  vision_options: dict | None = None) -> pd.DataFrame:
+                  point: int = 0, backend: str = "mjx", sensor: Sensor | None = None) -> pd.DataFrame:
         """Run one batch of episodes.
 
         Args:
@@ -76,20 +152,17 @@ class Runner:
             seed: Study seed.
             point: Study point index.
             backend: ``"mjx"`` or ``"mujoco"``.
-            sensor: ``"noise"`` (the statistical camera model, jitted over the batch)
-                or ``"vision"`` (rendered images through the OpenCV pipeline, one
-                episode at a time: :mod:`asal_batch.vision.sensor`).
-            vision_options: Keyword arguments of
-                :func:`asal_batch.vision.sensor.vision_approach_batch`.
+            sensor: The camera :class:`Sensor`; None: :data:`NOISE_SENSOR`, the
+                statistical camera model jitted over the batch
+                (:class:`asal_batch.vision.sensor.VisionSensor` renders the images).
 
         Returns:
             One outcome row per episode.
         """
         if backend not in ("mjx", "mujoco"):
             raise ValueError(f"backend {backend!r} is not one of 'mjx', 'mujoco'")
-        if sensor not in SENSORS:
-            raise ValueError(f"sensor {sensor!r} is not one of {list(SENSORS)}")
-        fns = _compiled()
+        sensor = NOISE_SENSOR if sensor is None else sensor
+        fns = batch_functions()
         knobs = cfg.knobs()
         installs = np.asarray(installs, np.int32)
         episodes = np.asarray(episodes, np.int32)
@@ -101,22 +174,18 @@ class Runner:
         def attempt(p, k=0, sel=None):
             f, jf = fields, jfields
             if sel is not None:
-                # Only the episodes that need it (the rendered path runs one at a time).
+                # Only the episodes that need it (a sensor that runs episodes one at a time).
                 p = jax.tree.map(lambda x: x[sel], p)
                 f = {key: v[sel] for key, v in fields.items()}
                 jf = {key: jnp.asarray(v) for key, v in f.items()}
             n = int(np.asarray(p.install).shape[0])
-            if sensor == "vision":
-                from asal_batch.vision.sensor import vision_approach_batch
-
-                a = vision_approach_batch(self, cfg, p, seed, point, attempt=k, **(vision_options or {}))
+            a = sensor.approach(self, cfg, p, seed, point, k)
+            if sensor.grasp_batch is not None:
                 # The grasp plants are jitted per batch shape: pad to a fixed size so that
-                # every batch and retry subset of the rendered path shares one compile.
-                size = VISION_GRASP_BATCH * -(-n // VISION_GRASP_BATCH)
+                # every batch and retry subset of this sensor shares one compile.
+                size = sensor.grasp_batch * -(-n // sensor.grasp_batch)
                 p, a, f = (_pad(x, size) for x in (p, a, f))
                 jf = {key: jnp.asarray(v) for key, v in f.items()}
-            else:
-                a = fns["approach"](self.table, knobs, self.noise_params, p)
             if backend == "mjx":
                 g = fns["grasp_mjx"](self.table, knobs, p, a, jf)
             else:
@@ -132,19 +201,17 @@ class Runner:
             if not again.any():
                 break
             retry = params._replace(key=jax.vmap(lambda kk: jax.random.fold_in(kk, 1000 + k))(params.key))
-            # The jitted batch keeps its shape (one compile); the rendered path re-runs
+            # A jitted batch keeps its shape (one compile); a per-episode sensor re-runs
             # only the aborted episodes.
-            sel = np.nonzero(again)[0] if sensor == "vision" else None
+            sel = np.nonzero(again)[0] if sensor.retries_subset else None
             df2 = attempt(retry, k, sel)
             if sel is not None:
                 df2.index = df.index[sel]
             else:
                 df2 = df2[again]
-            carry = ["interventions_confirm", "interventions_manual_id", "interventions_assist",
-                     "interventions_abort", "search_steps", "approach_steps", "robot_time_s"]
             back = cfg.vap_return_time
             prev = df.loc[again]
-            for c in carry:
+            for c in RETRY_CARRIED_COLUMNS:
                 df2[c] = df2[c] + prev[c] + (back if c == "robot_time_s" else 0)
             df2["attempts"] = prev["attempts"] + 1
             for c in df.columns:

@@ -2,7 +2,7 @@
 """A sweep compiles once, and runs as fast per episode as a single study point.
 
 The configuration is traced by the runner's jitted functions
-(:func:`asal_batch.runner._compiled`: ``sample``, ``approach``, ``grasp_mjx``), so
+(:func:`asal_batch.runner.batch_functions`: ``sample``, ``approach``, ``grasp_mjx``), so
 every point of a sweep should reuse the executables of the first batch. This
 benchmark checks it on a Latin-hypercube sweep of ``--points`` points (default 20)
 over ``robot_bias_sigma`` (the arm's absolute positioning error, 0.004..0.008 m
@@ -117,7 +117,7 @@ def main(argv=None) -> int:
     import jax
     import numpy as np
 
-    from asal_batch.runner import Runner, _compiled
+    from asal_batch.runner import Runner, batch_functions
     from asal_batch.study.config import load_study
     from asal_batch.study.sweep import point_configs
 
@@ -139,7 +139,7 @@ def main(argv=None) -> int:
     log(f"{len(points)} points x {args.episodes} episodes ({len(rows)} installs x {per_install}), "
         f"batch {args.batch_size}; single point: {args.single_episodes} episodes")
 
-    fns = _compiled()
+    fns = batch_functions()
 
     def cache_sizes() -> dict[str, int]:
         return {name: int(fns[name]._cache_size()) for name in BATCH_FUNCTIONS}

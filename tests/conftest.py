@@ -40,10 +40,10 @@ def runner(plan):
 
 @pytest.fixture(scope="session")
 def install5_shooter(plan):
-    """One 12 mm :class:`asal_batch.vision.validation.validate.InstallShooter` of install 5 for the session
+    """One 12 mm :class:`asal_batch.vision.validation.shooter.InstallShooter` of install 5 for the session
     (one scene compile and one GL context; tests set the pose, lights and fabrication
     they need)."""
-    from asal_batch.vision.validation.validate import InstallShooter
+    from asal_batch.vision.validation.shooter import InstallShooter
 
     shooter = InstallShooter(plan, 5, "12mm")
     yield shooter

@@ -152,25 +152,19 @@ def test_render_out_of_range(capsys, tmp_path, cached_plan, install):
     _assert_one_line_error(capsys, code, f"--render {install}", "1..102")
 
 
-@pytest.mark.parametrize("takes_gravity", [False, True])
-def test_render_calls_the_renderer(capsys, tmp_path, monkeypatch, cached_plan, takes_gravity):
+RENDER_MODULE = "asal_batch.vision.render"
+
+
+def test_render_calls_the_renderer(capsys, tmp_path, monkeypatch, cached_plan):
     # A stand-in renderer checks the call contract without MuJoCo (a real render
-    # takes about a minute on a CPU). The agreed signature has no gravity_scale; a
-    # renderer that takes one gets the plan's.
+    # takes about a minute on a CPU): the scene sags as the plan does.
     calls = []
 
-    if takes_gravity:
-        def render_vap_view(plan, install_number, out_path, lens="12mm", gravity_scale=1.0):
-            calls.append((len(plan), install_number, out_path, lens, gravity_scale))
-            return {"path": out_path}
-    else:
-        def render_vap_view(plan, install_number, out_path, lens="12mm"):
-            calls.append((len(plan), install_number, out_path, lens))
-            return {"path": out_path}
+    def render_vap_view(plan, install_number, out_path, lens="12mm", gravity_scale=1.0):
+        calls.append((len(plan), install_number, out_path, lens, gravity_scale))
+        return {"path": out_path}
 
-    fake = types.SimpleNamespace(render_vap_view=render_vap_view)
-    for name in cli.RENDER_MODULES:
-        monkeypatch.setitem(sys.modules, name, fake)
+    monkeypatch.setitem(sys.modules, RENDER_MODULE, types.SimpleNamespace(render_vap_view=render_vap_view))
     out = str(tmp_path / "vap5.png")
     script = str(tmp_path / "my_script.csv")
     code = cli.main(["truss", "--script", script, "--gravity-scale", "0.5",
@@ -178,13 +172,12 @@ def test_render_calls_the_renderer(capsys, tmp_path, monkeypatch, cached_plan, t
     captured = capsys.readouterr()
     assert code == 0, captured.err
     assert cached_plan == [(script, 0.5)]
-    assert calls == [(102, 5, out, "6mm") + ((0.5,) if takes_gravity else ())]
+    assert calls == [(102, 5, out, "6mm", 0.5)]
     assert captured.out.strip() == out
 
 
 def test_render_unavailable_exits_1(capsys, tmp_path, monkeypatch, cached_plan):
-    for name in cli.RENDER_MODULES:
-        monkeypatch.setitem(sys.modules, name, types.SimpleNamespace())
+    monkeypatch.setitem(sys.modules, RENDER_MODULE, types.SimpleNamespace())
     code = cli.main(["truss", "--render", "5", "--out", str(tmp_path / "v.png")])
     captured = capsys.readouterr()
     assert code == 1

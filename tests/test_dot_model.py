@@ -2,7 +2,7 @@
 
 The dot-level model projects each fabricated dot through the true camera pose
 and solves the planar pose the way the OpenCV pipeline does
-(``noise.planar_pose``, IPPE in JAX). Checked here: the JAX estimator against
+(``planar_pose.planar_pose``, IPPE in JAX). Checked here: the JAX estimator against
 ``cv2.solvePnPGeneric`` itself, the noise it draws against the spread it
 reports, the bias of a fabricated target, and that ``dot_model = 0`` leaves the
 target-level model's draws untouched. Each stochastic test states its seed and
@@ -317,7 +317,7 @@ def test_oversize_constants_follow_the_camera_and_pipeline():
 def test_bloom_common_moves_are_drawn_as_the_moments_say():
     """The bloom's common dot moves (scale and shift of the whole pattern, ``dot_bloom_common_*``).
 
-    A table drawn from the dot-level model (``calibrate.synthetic_table``, seed 3,
+    A table drawn from the dot-level model (``synthetic.synthetic_table``, seed 3,
     1,500 images at 10 in, lit so that the brightest dot is past the CCD's second
     bloom level) with almost no independent centroid noise: the errors divided by
     the moments' predicted std have a mean square of 1 per axis (within 0.15, about
@@ -327,7 +327,8 @@ def test_bloom_common_moves_are_drawn_as_the_moments_say():
     do carry them. Below the first bloom
     level the weight is 0.
     """
-    from asal_batch.vision.validation import calibrate as K
+    from asal_batch.vision.validation import likelihood as L
+    from asal_batch.vision.validation import synthetic as S
 
     tv = _target([0.0, 0.0, 10.0 * INCH], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0])
     e1, e0 = (np.exp(np.asarray(N.dot_log_exposures(tv.centre, tv.u, tv.v, i)[0])).max() for i in (1.0, 0.0))
@@ -338,10 +339,10 @@ def test_bloom_common_moves_are_drawn_as_the_moments_say():
     off = base.replace(dot_bloom_common_radial_px=0.0, dot_bloom_common_x_px=0.0, dot_bloom_common_y_px=0.0)
     sd = {}
     for name, params in (("on", on), ("off", off)):
-        t = K.synthetic_table(params, [10.0], [intensity], [0.0], 1500, seed=3, pose_sigma_in=0.1, tilt_sigma_deg=2.0)
+        t = S.synthetic_table(params, [10.0], [intensity], [0.0], 1500, seed=3, pose_sigma_in=0.1, tilt_sigma_deg=2.0)
         t = t[t["detected"].astype(bool)]
         assert len(t) > 1400, len(t)
-        mo = K.image_moments(params, K.batch_from_table(t))
+        mo = L.image_moments(params, L.batch_from_table(t))
         err = t[["est_x_m", "est_y_m", "est_z_m"]].to_numpy() - t[["true_x_m", "true_y_m", "true_z_m"]].to_numpy()
         if name == "on":  # (off, the errors are float32 round-off of the pose solve)
             z = (err - np.asarray(mo.mixture_mean())) / np.asarray(mo.predictive_sigma(params.outlier_scale))

@@ -11,7 +11,7 @@ import pytest
 from asal_batch import constants as C
 from asal_batch.vision.scene import build_install_scene, measure_capture_zone
 
-# Paper §3 (FACTS.md), typed here on purpose: the compiled hardware must match the
+# Paper §3, typed here on purpose: the compiled hardware must match the
 # paper, not merely the constants it was built from.
 PAPER_IN = {
     "tip_clearance": 1.75,
@@ -180,3 +180,19 @@ def test_roll_compliance_reads_on_the_wrist_sensor(scene5):
 
     assert roll > 0 and abs(roll * EE_ROLL_STIFFNESS - expected) < 0.05 * expected
     assert abs(abs(torque[0]) - expected) < 0.05 * expected
+
+
+def test_pyproject_ships_every_package_and_the_mjcf_parts():
+    """pyproject.toml lists the packages (mjcf/ is mapped into the package as asal_batch.mjcf),
+    so a new subpackage must be listed too, or a non-editable install leaves it out."""
+    import tomllib
+    from pathlib import Path
+
+    from asal_batch.vision.scene import mjcf_dir
+
+    root = Path(__file__).resolve().parents[1]
+    tool = tomllib.loads((root / "pyproject.toml").read_text(encoding="utf-8"))["tool"]["setuptools"]
+    found = {".".join(p.relative_to(root).parent.parts) for p in (root / "asal_batch").rglob("__init__.py")}
+    assert set(tool["packages"]) == found | {"asal_batch.mjcf"}
+    src = root / tool["package-dir"]["asal_batch.mjcf"]
+    assert sorted(p.name for p in src.glob("*.xml")) == sorted(p.name for p in mjcf_dir().glob("*.xml"))

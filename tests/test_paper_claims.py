@@ -69,10 +69,10 @@ def test_tracking_approach_saves_robot_time(run):
 def test_study_points_share_one_compile(run):
     """Configurations are traced: new study points of an already compiled batch
     shape add no compilation (a static configuration would add one per point)."""
-    from asal_batch.runner import _compiled
+    from asal_batch.runner import batch_functions
 
     run()
-    fns = _compiled()
+    fns = batch_functions()
     names = ("sample", "approach", "grasp_mjx")
     before = {n: fns[n]._cache_size() for n in names}
     for changes in ({"capture_margin_x_in": 0.5}, {"gravity_scale": 0.5, "lens": "6mm"},

@@ -211,7 +211,7 @@ def uninterrupted(tmp_path_factory):
 
     tmp = tmp_path_factory.mktemp("whole")
     path = write(tmp, SWEEP3, "sweep3.toml")
-    fns = runner._compiled()
+    fns = runner.batch_functions()
     before = {k: f._cache_size() for k, f in fns.items()}
     code = cli.main(["run", str(path), "--out", str(tmp / "out")])
     after = {k: f._cache_size() for k, f in fns.items()}

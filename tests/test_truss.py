@@ -1,8 +1,8 @@
-"""Geometry of the 102-strut planar tetrahedral truss (paper §1.2, FACTS.md "Structure").
+"""Geometry of the 102-strut planar tetrahedral truss (paper §1.2).
 
 Each test checks one property the rest of the simulator relies on: the counts and
-lengths the paper and the Langley reports give, the insertion-frame convention of
-FACTS.md "Frames", the receptacle hardware offsets, and the target pattern's lack of
+lengths the paper and the Langley reports give, the insertion-frame convention
+(:mod:`asal_batch.truss.geometry`; tool frame of paper §3), the receptacle hardware offsets, and the target pattern's lack of
 symmetry (which is what lets the vision tell a receptacle from its twin on the
 opposite side of a node).
 """
@@ -100,12 +100,11 @@ def test_lookups(truss):
         truss.node_id("T19")
 
 
-# -- insertion frames (FACTS.md "Frames") ----------------------------------------------
+# -- insertion frames (paper §3 tool frame) --------------------------------------------
 
 def _approach_elevation_deg(layer: str) -> float:
-    # The tilt of the approach out of the horizontal is a recent choice in constants;
-    # without it the approach is horizontal, as geometry.py first defined it.
-    return getattr(C, "APPROACH_ELEVATION_DEG", {}).get(layer, 0.0)
+    # The tilt of the approach out of the horizontal, per strut layer (a choice).
+    return C.APPROACH_ELEVATION_DEG[layer]
 
 
 def test_insertion_frames(truss):

@@ -25,7 +25,7 @@ RANGE_TOL_IN = 0.25
 
 
 def _vision(plan, runner, cfg, episodes=1):
-    from asal_batch.vision.sensor import run_vision_episodes
+    from asal_batch.vision.episodes import run_vision_episodes
 
     records: dict = {}
     df = run_vision_episodes(plan, cfg, [INSTALL], episodes, seed=0, runner=runner, records=records)

@@ -7,7 +7,7 @@ appears turned 180 deg relative to the left one (its receptacle points the
 other way along the strut).
 
 Renders run with shadows off (speed; the shadow bias is the noise model's
-business) through :func:`asal_batch.vision.validation.validate.make_shooter` (HDR radiance as
+business) through :func:`asal_batch.vision.validation.shooter.make_shooter` (HDR radiance as
 :func:`asal_batch.vision.render.render_radiance`, so that the CCD model sees
 over-exposure; only the rendering camera's housing lit). Seeds: CCD noise seed 7 unless stated.
 Tolerances: 0.05 in per axis on the target centre (the brief), 1 px on dot
@@ -23,7 +23,7 @@ from asal_batch import constants as C
 from asal_batch.vision import ccd
 from asal_batch.vision import pipeline as P
 from asal_batch.sensing import variable_intensity
-from asal_batch.vision.validation.validate import make_shooter
+from asal_batch.vision.validation.shooter import make_shooter
 
 INSTALL = 5
 #: Target-centre tolerance per camera axis [in] (the brief; the paper's pose
@@ -41,7 +41,7 @@ def _variable(range_in: float) -> float:
 
 @pytest.fixture(scope="module")
 def shoot(plan, install5_shooter):
-    """Module-wide cached :func:`asal_batch.vision.validation.validate.make_shooter` on the session's install-5 shooter."""
+    """Module-wide cached :func:`asal_batch.vision.validation.shooter.make_shooter` on the session's install-5 shooter."""
     return make_shooter(plan, INSTALL, shooter=install5_shooter)
 
 
@@ -331,7 +331,7 @@ def test_annotate_draws(shoot):
 
 
 def test_bloom_moves_a_dot_only_once_its_plateau_passes_the_first_bloom_level(install5_shooter):
-    """validate.bloom_centroid_shifts: no shift below the CCD's first bloom level, a column shift at it.
+    """bloom.bloom_centroid_shifts: no shift below the CCD's first bloom level, a column shift at it.
 
     The brightest pixel of a dot is 1.13 times its model exposure (gain and
     the lamps), and the CCD model blooms from 1.1 full wells: at a
@@ -342,7 +342,7 @@ def test_bloom_moves_a_dot_only_once_its_plateau_passes_the_first_bloom_level(in
     their moves across the columns stay smaller. 3 poses of the 12 mm, 10.5 in
     cell, seed 1.
     """
-    from asal_batch.vision.validation.validate import bloom_centroid_shifts
+    from asal_batch.vision.validation.bloom import bloom_centroid_shifts
 
     df = bloom_centroid_shifts([0.9, 0.98], lens="12mm", range_in=10.5, poses=3, shooter=install5_shooter)
     low = df[df["exposure"] == 0.9]
@@ -354,7 +354,7 @@ def test_bloom_moves_a_dot_only_once_its_plateau_passes_the_first_bloom_level(in
     assert hit["dy_px"].abs().mean() > hit["dx_px"].abs().mean(), hit
     # Below the bloom the pattern's scale is untouched; the reader of the scale
     # sees every fully matched image.
-    from asal_batch.vision.validation.validate import bloom_scale_changes
+    from asal_batch.vision.validation.bloom import bloom_scale_changes
 
     sc = bloom_scale_changes(df)
     assert len(sc[sc["exposure"] == 0.9]) == 3 * len(install5_shooter.sides), sc
@@ -366,12 +366,12 @@ def test_bloom_moves_a_dot_only_once_its_plateau_passes_the_first_bloom_level(in
 
 
 def test_bloom_scale_changes_reads_a_common_scale_change_and_ignores_a_common_shift():
-    """validate.bloom_scale_changes on made-up moves: a 0.2 % growth about the dots' mean plus a
+    """bloom.bloom_scale_changes on made-up moves: a 0.2 % growth about the dots' mean plus a
     0.3 px shift reads as scale 0.002 (to 1e-12) and mean move (0.3, 0); an image with a dot
     unmatched is dropped; a table without the dots' positions is refused."""
     import pandas as pd
 
-    from asal_batch.vision.validation.validate import bloom_scale_changes
+    from asal_batch.vision.validation.bloom import bloom_scale_changes
 
     pos = np.array([[100.0, 50.0], [140.0, 52.0], [141.0, 90.0], [99.0, 91.0], [112.0, 60.0]])
     r = pos - pos.mean(axis=0)
@@ -388,13 +388,13 @@ def test_bloom_scale_changes_reads_a_common_scale_change_and_ignores_a_common_sh
 
 
 def test_bloom_common_modes_summarise_the_probe_per_band():
-    """validate.bloom_common_modes on made-up probe rows: images whose dots all grow by 0.1 % and
+    """bloom.bloom_common_modes on made-up probe rows: images whose dots all grow by 0.1 % and
     shift by (0.02, 0.04) px in the first band, and by three times that in the second, give the
     radial move 0.001 x the dots' RMS radius, x 0.02, y 0.04 and second-band gains of 3 (to 1e-9);
     rows with no first-band image are refused."""
     import pandas as pd
 
-    from asal_batch.vision.validation.validate import bloom_common_modes
+    from asal_batch.vision.validation.bloom import bloom_common_modes
 
     pos = np.array([[100.0, 50.0], [140.0, 52.0], [141.0, 90.0], [99.0, 91.0], [112.0, 60.0]])
     r = pos - pos.mean(axis=0)

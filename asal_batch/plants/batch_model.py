@@ -48,11 +48,8 @@ SUBSTEPS = 30
 #: reading differed from MJX's by 2 %, enough to move a relieved end 0.02 in.
 SOLVER_ITERATIONS = 16
 #: Highest natural frequency allowed to a joint [rad/s]; stiffer joints get armature.
+#: choice: with the 10 ms step (``TIMESTEP``), 0.2 rad per step.
 MAX_OMEGA = 20.0
-#: Lumped mass of a node with its receptacles [kg] for the pivot's dynamics. choice.
-NODE_MASS = 2.0
-#: End-effector roll inertia [kg m^2]: 20 kg over 1.78 m (choice, scene.py's EE).
-EE_ROLL_INERTIA = 5.4
 #: Critical damping ratio of every compliant joint. choice: settles without ringing.
 DAMPING_RATIO = 1.0
 #: Capture constraint solref (time constant [s], damping ratio). choice: the time
@@ -60,32 +57,46 @@ DAMPING_RATIO = 1.0
 #: constraint went unstable against the 5.4 kg m^2 end-effector roll inertia.
 CAPTURE_SOLREF = (2 * TIMESTEP, 1.0)
 
+#: Template placeholders of the receptacle bodies along Y [m]: pivot position,
+#: arm to the centre of mass and to the groove site. Every episode overwrites them
+#: (``body_pos``, ``body_ipos``, ``site_pos``), but they stay part of the model:
+#: MuJoCo derives ``body_invweight0`` (which scales the capture constraints'
+#: regularisation) from the compiled template.
+TEMPLATE_PIVOT_Y, TEMPLATE_ARM_Y, TEMPLATE_GROOVE_Y = 2.0, 1.1, 1.11
+#: Rotational inertia of each receptacle body about its centre of mass [kg m^2].
+#: choice: small; the pivot's mass (``constants.PIVOT_NODE_MASS``) sits at the arm's end.
+RECEPTACLE_BODY_INERTIA = 0.01
+#: Mass [kg] and inertia [kg m^2] of the wrist body. choice: heavy enough that the
+#: end-effector's loads do not move it between the pose writes of each step.
+WRIST_MASS = 1.0e6
+
 JOINTS = ("l_hinge0", "l_hinge1", "l_slide", "r_hinge0", "r_hinge1", "r_slide", "ee_roll")
 
 
 def template_xml() -> str:
     """MJCF of the grasp-phase model (per-episode fields are set afterwards)."""
     half = C.END_EFFECTOR_LENGTH / 2
+    ri, ee_i, ee_ax = RECEPTACLE_BODY_INERTIA, C.EE_ROLL_INERTIA, C.EE_AXIAL_INERTIA
     rec = ""
     for s, y in (("l", 1.0), ("r", -1.0)):
         rec += f"""
-  <body name="rec_{s}" pos="0 {y * 2:.3f} 0">
+  <body name="rec_{s}" pos="0 {y * TEMPLATE_PIVOT_Y:.3f} 0">
    <joint name="{s}_hinge0" type="hinge" axis="1 0 0"/>
    <joint name="{s}_hinge1" type="hinge" axis="0 0 1"/>
    <joint name="{s}_slide" type="slide" axis="0 1 0"/>
-   <inertial pos="0 {-y * 1.1:.3f} 0" mass="{NODE_MASS}" diaginertia="0.01 0.01 0.01"/>
-   <site name="groove_{s}" pos="0 {-y * 1.11:.3f} 0" size="0.005"/>
+   <inertial pos="0 {-y * TEMPLATE_ARM_Y:.3f} 0" mass="{C.PIVOT_NODE_MASS}" diaginertia="{ri} {ri} {ri}"/>
+   <site name="groove_{s}" pos="0 {-y * TEMPLATE_GROOVE_Y:.3f} 0" size="0.005"/>
   </body>"""
     xml = f"""<mujoco model="asal_grasp_batch">
  <option timestep="{TIMESTEP}" gravity="0 0 0" integrator="implicitfast" iterations="{SOLVER_ITERATIONS}" ls_iterations="{SOLVER_ITERATIONS}" tolerance="1e-12"/>
  <worldbody>
   <body name="wrist">
    <freejoint name="robot"/>
-   <inertial pos="0 0 0" mass="1e6" diaginertia="1e6 1e6 1e6"/>
+   <inertial pos="0 0 0" mass="{WRIST_MASS}" diaginertia="{WRIST_MASS} {WRIST_MASS} {WRIST_MASS}"/>
    <body name="ee">
     <joint name="ee_roll" type="hinge" axis="1 0 0"/>
-    <inertial pos="0 0 0" mass="20" diaginertia="{EE_ROLL_INERTIA} 0.05 {EE_ROLL_INERTIA}"/>
-    <site name="wrist_ft" pos="-0.1524 0 0" size="0.01"/>
+    <inertial pos="0 0 0" mass="{C.EE_MASS}" diaginertia="{ee_i} {ee_ax} {ee_i}"/>
+    <site name="wrist_ft" pos="{-C.WRIST_FT_SETBACK} 0 0" size="0.01"/>
     <site name="finger_l" pos="0 {half:.6f} 0" size="0.005"/>
     <site name="finger_r" pos="0 {-half:.6f} 0" size="0.005"/>
    </body>
@@ -138,21 +149,8 @@ def episode_fields(table, install: np.ndarray, groove_offset: np.ndarray, ee_rol
     groove = table.groove[install]  # (B, 2, 3) nominal
     arm = groove - pivot
     R = np.linalg.norm(arm, axis=-1)  # (B, 2)
-    # Joint rest positions (small-angle): tangents scaled by the arm for the hinges.
-    tang = np.stack([np.cross(axes[:, :, 0], arm), np.cross(axes[:, :, 1], arm), axes[:, :, 2]], axis=-1)  # (B,2,3,3)
-    q_rest = np.linalg.solve(tang, groove_offset[..., None])[..., 0]  # (B, 2, 3)
-    # Newton on MuJoCo's exact joint chain (hinge0, then hinge1, then the slide along
-    # the rotated arm axis): the small-angle guess misses the arc's drop by ~1 mm.
-    target = arm + groove_offset
-    for _ in range(4):
-        res = _chain(axes, arm, q_rest) - target
-        jac = np.stack([(_chain(axes, arm, q_rest + 1e-7 * np.eye(3)[j]) - target - res) / 1e-7
-                        for j in range(3)], axis=-1)
-        q_rest = q_rest - np.linalg.solve(jac, res[..., None])[..., 0]
-    inertia_hinge = NODE_MASS * R**2
-    mass = np.stack([inertia_hinge, inertia_hinge, np.full_like(R, NODE_MASS)], axis=-1)  # (B,2,3)
-    arm_extra = np.maximum(stiff / MAX_OMEGA**2 - mass, 0.0)
-    damping = 2 * DAMPING_RATIO * np.sqrt(stiff * (mass + arm_extra))
+    q_rest = _spring_rest(axes, arm, groove_offset)
+    arm_extra, damping = _pivot_dynamics(stiff, R)
     # Joint order (body tree): robot free joint, ee_roll, l_hinge0/1, l_slide, r_*.
     jnt_axis = np.zeros((B, 8, 3))
     jnt_axis[:, 0] = [0, 0, 1]
@@ -161,7 +159,7 @@ def episode_fields(table, install: np.ndarray, groove_offset: np.ndarray, ee_rol
     jnt_stiff[:, 1] = ee_roll_stiffness
     dof_damping = np.zeros((B, 13))
     dof_armature = np.zeros((B, 13))
-    dof_damping[:, 6] = 2 * DAMPING_RATIO * np.sqrt(ee_roll_stiffness * EE_ROLL_INERTIA)
+    dof_damping[:, 6] = 2 * DAMPING_RATIO * np.sqrt(ee_roll_stiffness * C.EE_ROLL_INERTIA)
     qpos_spring = np.zeros((B, 7 + 7))
     qpos_spring[:, 3] = 1.0
     for s in range(2):
@@ -179,7 +177,7 @@ def episode_fields(table, install: np.ndarray, groove_offset: np.ndarray, ee_rol
     body_ipos[:, 3] = arm[:, 0]
     body_ipos[:, 4] = arm[:, 1]
     site_pos = np.zeros((B, 5, 3))
-    site_pos[:, 0] = [-0.1524, 0, 0]
+    site_pos[:, 0] = [-C.WRIST_FT_SETBACK, 0, 0]
     site_pos[:, 1] = [0, C.END_EFFECTOR_LENGTH / 2, 0]
     site_pos[:, 2] = [0, -C.END_EFFECTOR_LENGTH / 2, 0]
     site_pos[:, 3] = arm[:, 0]
@@ -195,6 +193,36 @@ def episode_fields(table, install: np.ndarray, groove_offset: np.ndarray, ee_rol
         "jnt_stiffness": jnt_stiff, "dof_damping": dof_damping, "dof_armature": dof_armature,
         "qpos_spring": qpos_spring, "eq_data": eq_data, "qpos0": qpos0,
     }
+
+
+def _spring_rest(axes: np.ndarray, arm: np.ndarray, groove_offset: np.ndarray) -> np.ndarray:
+    """Pivot joint values (B, 2, 3) that put each groove at its true position."""
+    # Joint rest positions (small-angle): tangents scaled by the arm for the hinges.
+    tang = np.stack([np.cross(axes[:, :, 0], arm), np.cross(axes[:, :, 1], arm), axes[:, :, 2]], axis=-1)  # (B,2,3,3)
+    q_rest = np.linalg.solve(tang, groove_offset[..., None])[..., 0]  # (B, 2, 3)
+    # Newton on MuJoCo's exact joint chain (hinge0, then hinge1, then the slide along
+    # the rotated arm axis): the small-angle guess misses the arc's drop by ~1 mm.
+    target = arm + groove_offset
+    for _ in range(4):
+        res = _chain(axes, arm, q_rest) - target
+        jac = np.stack([(_chain(axes, arm, q_rest + 1e-7 * np.eye(3)[j]) - target - res) / 1e-7
+                        for j in range(3)], axis=-1)
+        q_rest = q_rest - np.linalg.solve(jac, res[..., None])[..., 0]
+    return q_rest
+
+
+def _pivot_dynamics(stiff: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Armature and damping (B, 2, 3) of the pivot joints.
+
+    The hinges swing the pivot mass on its arm ``R``, the slide moves it; a joint
+    whose natural frequency would exceed ``MAX_OMEGA`` gets the armature that caps
+    it, and every joint is damped at ``DAMPING_RATIO``.
+    """
+    inertia_hinge = C.PIVOT_NODE_MASS * R**2
+    mass = np.stack([inertia_hinge, inertia_hinge, np.full_like(R, C.PIVOT_NODE_MASS)], axis=-1)  # (B,2,3)
+    arm_extra = np.maximum(stiff / MAX_OMEGA**2 - mass, 0.0)
+    damping = 2 * DAMPING_RATIO * np.sqrt(stiff * (mass + arm_extra))
+    return arm_extra, damping
 
 
 def _rot(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:

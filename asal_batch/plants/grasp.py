@@ -97,7 +97,7 @@ def run_grasp_mjx(cfg, table, params, ap, fields, return_trace: bool = False):
         fields: Per-episode model fields (``batch_model.episode_fields``), JAX arrays.
 
     Returns:
-        Batched final :class:`~asal_batch.guidance.procedure.GraspState`; with
+        Batched final :class:`~asal_batch.guidance.grasp.GraspState`; with
         ``return_trace`` also the per-slot plant reports (for parity debugging).
     """
     mjx = _import_mjx()
@@ -184,15 +184,11 @@ def _native_decide(cfg, table, params, plan, gs, obs, p_true, r_true, p_prev, k)
     return jax.vmap(one)(params, plan, gs, obs, p_true, r_true, p_prev)
 
 
-def run_grasp_native(cfg, table, params, ap, fields, trace=None):
-    """The same grasp sequences with the MuJoCo C engine (one ``MjData`` per episode).
-
-    The controller and sensing functions are the same jitted JAX code as the MJX
-    plant's, batched over episodes; the physics substeps run in C.
-    """
+def _native_models(fields, B: int):
+    """One compiled template ``MjModel`` with its episode's fields, and its ``MjData``
+    at the spring rest positions, per episode."""
     import mujoco
 
-    B = int(np.asarray(params.install).shape[0])
     models, datas = [], []
     for i in range(B):
         m = bm.compile_template()
@@ -203,29 +199,54 @@ def run_grasp_native(cfg, table, params, ap, fields, trace=None):
         mujoco.mj_forward(m, d)
         models.append(m)
         datas.append(d)
+    return models, datas
 
+
+def _native_move(models, datas, active, ps, qs) -> dict:
+    """Step every episode's physics through one robot move in the C engine.
+
+    Returns:
+        What the plant reports after the move, batched: the end-effector and
+        receptacle orientations, the site positions and the force-torque reading
+        averaged over the settling substeps.
+    """
+    import mujoco
+
+    B = len(models)
+    obs = {"xmat_ee": np.zeros((B, 3, 3)), "site_xpos": np.zeros((B, 5, 3)),
+           "xmat_rec": np.zeros((B, 2, 3, 3)), "sensordata": np.zeros((B, 6))}
+    for i in range(B):
+        m, d = models[i], datas[i]
+        d.eq_active[:] = active[i]
+        acc = np.zeros(m.nsensordata)
+        for j in range(bm.SUBSTEPS):
+            d.qpos[0:3] = ps[i, j]
+            d.qpos[3:7] = qs[i, j]
+            d.qvel[0:6] = 0.0
+            mujoco.mj_step(m, d)
+            if j >= N_MOVE:
+                acc += d.sensordata
+        obs["xmat_ee"][i] = d.xmat[2].reshape(3, 3)
+        obs["site_xpos"][i] = d.site_xpos
+        obs["xmat_rec"][i] = d.xmat[3:5].reshape(2, 3, 3)
+        obs["sensordata"][i] = acc / (bm.SUBSTEPS - N_MOVE)
+    return obs
+
+
+def run_grasp_native(cfg, table, params, ap, fields, trace=None):
+    """The same grasp sequences with the MuJoCo C engine (one ``MjData`` per episode).
+
+    The controller and sensing functions are the same jitted JAX code as the MJX
+    plant's, batched over episodes; the physics substeps run in C.
+    """
+    B = int(np.asarray(params.install).shape[0])
+    models, datas = _native_models(fields, B)
     plan, gs, p_prev, r_prev = _native_start(cfg, table, params, ap)
     active = np.zeros((B, 2), bool)
     for k in range(P.GRASP_SLOTS):
         _, _, p_true, r_true = _native_command(cfg, table, params, plan, gs, k)
         ps, qs = (np.asarray(x) for x in _native_targets(p_prev, r_prev, p_true, r_true))
-        obs = {"xmat_ee": np.zeros((B, 3, 3)), "site_xpos": np.zeros((B, 5, 3)),
-               "xmat_rec": np.zeros((B, 2, 3, 3)), "sensordata": np.zeros((B, 6))}
-        for i in range(B):
-            m, d = models[i], datas[i]
-            d.eq_active[:] = active[i]
-            acc = np.zeros(m.nsensordata)
-            for j in range(bm.SUBSTEPS):
-                d.qpos[0:3] = ps[i, j]
-                d.qpos[3:7] = qs[i, j]
-                d.qvel[0:6] = 0.0
-                mujoco.mj_step(m, d)
-                if j >= N_MOVE:
-                    acc += d.sensordata
-            obs["xmat_ee"][i] = d.xmat[2].reshape(3, 3)
-            obs["site_xpos"][i] = d.site_xpos
-            obs["xmat_rec"][i] = d.xmat[3:5].reshape(2, 3, 3)
-            obs["sensordata"][i] = acc / (bm.SUBSTEPS - N_MOVE)
+        obs = _native_move(models, datas, active, ps, qs)
         gs, capture = _native_decide(cfg, table, params, plan, gs, obs, p_true, r_true, p_prev, k)
         if trace is not None:
             trace.append({"obs": obs, "gs": jax.tree.map(np.asarray, gs), "p_true": np.asarray(p_true)})

@@ -4,7 +4,19 @@ This package is the statistical sensor of the batch runs (no OpenCV, no
 renderer; those are in :mod:`asal_batch.vision`). Its public names are
 exported here, so users and the other packages write
 ``from asal_batch import sensing`` and ``sensing.observe(...)`` whatever module
-of this package defines them.
+of this package defines them. Its modules, each of one concern:
+
+* :mod:`~asal_batch.sensing.camera`: the pinhole camera (frames, projection);
+* :mod:`~asal_batch.sensing.params`: :class:`NoiseModelParams`;
+* :mod:`~asal_batch.sensing.target`: the dot pattern and the angle convention;
+* :mod:`~asal_batch.sensing.exposure`: lighting, lit and bled, the bloom law;
+* :mod:`~asal_batch.sensing.fabrication`: fabrication errors, fit acceptance;
+* :mod:`~asal_batch.sensing.target_level`: the target-level position model;
+* :mod:`~asal_batch.sensing.planar_pose`: the pipeline's IPPE solver in JAX;
+* :mod:`~asal_batch.sensing.dot_model`: the dot-level position model;
+* :mod:`~asal_batch.sensing.observe`: one image (:func:`observe`) and target
+  identification (:func:`select_target`);
+* :mod:`~asal_batch.sensing.numerics`: numeric guards.
 """
 
 from asal_batch.sensing.camera import (
@@ -17,43 +29,51 @@ from asal_batch.sensing.camera import (
     project,
     rotation_from_mujoco,
 )
-from asal_batch.sensing.noise import (
+from asal_batch.sensing.numerics import float_tiny
+from asal_batch.sensing.params import NoiseModelParams
+from asal_batch.sensing.target import (
     DOT_UV,
     DOT_RADIUS,
-    LIGHT_REF_RANGE,
     TARGET_EXTENT,
-    SIZE_REF,
     BLEED_PAIR,
     BLEED_GAP,
+    TargetView,
+    target_angles,
+    wrap_angle,
+)
+from asal_batch.sensing.exposure import (
+    LIGHT_REF_RANGE,
+    SIZE_REF,
     HOUSING_LIGHTS_CAM,
-    DOT_OUTLIER_WIDTH,
-    DOT_BLOOM_COMMON_WIDTH,
-    DOT_BLOOM_SECOND_EXPOSURE,
-    DOT_BLOOM_SECOND_GAIN,
     BLOOM_PX_PER_FULLWELL,
     BLOOM_COLUMN_STRETCH,
     OVERSIZE_REACH_RADII,
     PAIR_REACH_RADII,
-    float_tiny,
-    NoiseModelParams,
-    TargetView,
-    ImageObservation,
-    Selection,
+    Exposures,
     variable_intensity,
     log_exposure,
     reference_radiance,
     dot_log_exposures,
     exposure_terms,
-    Exposures,
     detection_probabilities,
     bloom_threshold_factor,
     log_image_scale,
+)
+from asal_batch.sensing.fabrication import (
+    fabrication_terms,
     fit_probability,
     fit_probability_px,
-    fabrication_terms,
-    dot_image_points,
+)
+from asal_batch.sensing.planar_pose import (
     planar_pose_branches,
     planar_pose,
+)
+from asal_batch.sensing.dot_model import (
+    DOT_OUTLIER_WIDTH,
+    DOT_BLOOM_COMMON_WIDTH,
+    DOT_BLOOM_SECOND_EXPOSURE,
+    DOT_BLOOM_SECOND_GAIN,
+    dot_image_points,
     dot_sigma,
     dot_saturation,
     dot_bloom_common_weight,
@@ -64,9 +84,11 @@ from asal_batch.sensing.noise import (
     dot_pose_gains,
     dot_position_sigma,
     dot_level_position,
-    target_angles,
+)
+from asal_batch.sensing.observe import (
+    ImageObservation,
+    Selection,
     visibility,
-    wrap_angle,
     observe,
     select_target,
     observe_candidates,

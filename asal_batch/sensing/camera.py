@@ -123,20 +123,31 @@ def camera_to_world(p_cam, cam_pos, cam_rot):
     return jnp.asarray(cam_pos) + jnp.matmul(jnp.asarray(cam_rot), jnp.asarray(p_cam)[..., None])[..., 0]
 
 
-def project(p_cam, intr: CameraIntrinsics):
-    """Pinhole projection of camera-frame points to pixel coordinates.
+def project(p_cam, intr: CameraIntrinsics | None = None):
+    """Pinhole projection of camera-frame points: pixels, or normalised image coordinates.
+
+    Every point the camera model projects goes through here. With intrinsics
+    it gives pixels, ``(cx + f * x / z, cy + f * y / z)``; without, the
+    normalised image coordinates ``(x / z, y / z)`` (pixels = f * these +
+    principal point) that the planar pose solver works in. The pixel form
+    multiplies by ``f`` before dividing by ``z`` rather than scaling the
+    normalised coordinates, so each form is the exact float operation order
+    its callers rely on.
 
     No guard against ``z <= 0``: points behind the camera give meaningless (or
-    infinite) pixels, and callers that may see them must mask on ``z > 0``.
+    infinite) coordinates, and callers that may see them must mask on ``z > 0``.
 
     Args:
         p_cam: Points in the camera frame, shape (..., 3) [m].
-        intr: Camera intrinsics.
+        intr: Camera intrinsics; None: normalised image coordinates.
 
     Returns:
-        Pixel coordinates ``(column, row)``, shape (..., 2).
+        ``(column, row)`` pixel coordinates, or ``(x / z, y / z)`` without
+        intrinsics, shape (..., 2).
     """
     p = jnp.asarray(p_cam)
+    if intr is None:
+        return p[..., :2] / p[..., 2:3]
     z = p[..., 2]
     col = intr.cx + intr.f_px * p[..., 0] / z
     row = intr.cy + intr.f_px * p[..., 1] / z

@@ -30,18 +30,36 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
-import difflib
 import functools
-import json
+import inspect
 import os
 import re
-import reprlib
 import tomllib
-import typing
 from pathlib import Path
 from typing import Any, Mapping
 
+import asal_batch.episode as episode_module
 from asal_batch.episode import EpisodeConfig
+from asal_batch.sensing import NoiseModelParams
+from asal_batch.study.schema import (
+    TYPE_WORDS,
+    StudyError,
+    config_defaults,
+    config_types,
+    key_text,
+    show,
+    suggest,
+    to_float,
+    toml_value,
+    type_ok,
+    unknown_message,
+)
+from asal_batch.study.sweep import expand_points, parse_sweep
+from asal_batch.truss.script import load_plan
+
+__all__ = ["BACKENDS", "MAX_BATCH_SIZE", "MAX_EPISODES_PER_POINT", "MAX_FILE_BYTES", "MAX_KEY_DEPTH", "MAX_SEED",
+           "NAME_PATTERN", "OVERRIDE_FLAGS", "STUDY_DEFAULTS", "TABLES", "Study", "StudyError", "config_field_docs",
+           "load_study", "resolve_plan", "toml_value"]
 
 #: Backends :func:`asal_batch.runner.run_episodes` accepts.
 BACKENDS = ("mjx", "mujoco")
@@ -90,10 +108,6 @@ _DEEP_KEY = re.compile(r"""(?<![A-Za-z0-9_-])(?:(?:[A-Za-z0-9_-]++|"[^"\n]*+"|'[
 MAX_EPISODES_PER_POINT = 2**31 - 1
 
 
-class StudyError(ValueError):
-    """A study file (or a command-line override) that cannot be run, and why."""
-
-
 @dataclasses.dataclass(frozen=True)
 class Study:
     """A validated study: what to run, fully resolved.
@@ -135,14 +149,10 @@ class Study:
 
     def camera_model(self):
         """The statistical camera model's parameters: the study's file, or the defaults."""
-        from asal_batch.sensing import NoiseModelParams
-
         return NoiseModelParams() if self.noise_params is None else NoiseModelParams.load_json(self.noise_params)
 
     def points(self) -> list[dict]:
         """Point index -> EpisodeConfig overrides (``[{}]`` without a sweep)."""
-        from asal_batch.study.sweep import expand_points
-
         return expand_points(self)
 
     def plan(self):
@@ -188,90 +198,8 @@ class Study:
         return "\n".join(lines) + "\n"
 
 
-def toml_value(value: Any) -> str:
-    """A scalar as a TOML literal (``true``, ``2``, ``0.00025``, ``"12mm"``).
-
-    ``repr`` of a float is the shortest text that reads back to the same float, and
-    is valid TOML (``1e-06``, ``inf``, ``nan`` included); JSON string escapes are a
-    subset of TOML's basic-string escapes.
-    """
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        return repr(value)
-    if isinstance(value, str):
-        return json.dumps(value, ensure_ascii=False)
-    raise TypeError(f"no TOML literal for {value!r}")
-
-
-#: Short reprs for messages: a 10,000-item list or a 3,000-level nested table read
-#: from a file must not become a 60 kB message (or a RecursionError).
-_REPR = reprlib.Repr()
-_REPR.maxlevel, _REPR.maxlist, _REPR.maxtuple, _REPR.maxdict = 3, 8, 8, 6
-_REPR.maxstring, _REPR.maxother, _REPR.maxlong = 80, 80, 40
-
-
-def _show(value: Any) -> str:
-    """``repr(value)`` for a message, shortened when the value is long or deeply nested."""
-    short = _REPR.repr(value)
-    # Nothing was cut: the plain repr is as short, and keeps a table's keys in file order.
-    return repr(value) if "..." not in short else short
-
-
-def _key(key: str) -> str:
-    """A key read from the file as a message shows it: bare when it is a plain
-    name, quoted otherwise (a quoted TOML key may hold a newline or be empty)."""
-    return key if re.fullmatch(r"[A-Za-z0-9_-]{1,80}", key) else _show(key)
-
-
-def _to_float(value: Any) -> float | None:
-    """``float(value)`` for a number that passed the type check, or ``None`` when
-    it is an integer too large for a float (TOML integers have no size limit)."""
-    try:
-        return float(value)
-    except OverflowError:
-        return None
-
-
-def _suggest(key: str, allowed) -> str:
-    close = difflib.get_close_matches(key, list(allowed), n=1, cutoff=0.6)
-    return f"did you mean {close[0]!r}?" if close else ""
-
-
-def _unknown(what: str, hint: str, rest: str) -> str:
-    # "unknown key [study] episods (did you mean 'episodes'?); allowed keys: ..."
-    return f"{what} ({hint}); {rest}" if hint else f"{what}; {rest}"
-
-
-#: What a TOML value of each Python type looks like, for the type-error messages.
-_TYPE_WORDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string in quotes"}
-
-
-def _type_ok(value: Any, want: type) -> bool:
-    # bool is an int in Python but never a sensible count or length in a study file.
-    if want is bool:
-        return isinstance(value, bool)
-    if isinstance(value, bool):
-        return False
-    if want is float:
-        return isinstance(value, (int, float))
-    return isinstance(value, want)
-
-
-def _config_types() -> dict[str, type]:
-    # The annotations are strings (``from __future__ import annotations``); resolve them.
-    hints = typing.get_type_hints(EpisodeConfig)
-    return {f.name: hints.get(f.name, object) for f in dataclasses.fields(EpisodeConfig)}
-
-
-def _config_defaults() -> dict[str, Any]:
-    return {f.name: f.default for f in dataclasses.fields(EpisodeConfig)}
-
-
 @functools.lru_cache(maxsize=4)
 def _resolve_plan_cached(script: str | None, mtime_ns: int, gravity_scale: float):
-    from asal_batch.truss.script import load_plan
-
     return load_plan(script, gravity_scale=gravity_scale)
 
 
@@ -294,6 +222,12 @@ def resolve_plan(script: str | os.PathLike | None, gravity_scale: float = 1.0):
 
 def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = None) -> Study:
     """Read and validate a study file.
+
+    The steps, in the order their messages come: read the file
+    (:func:`_read_toml`), check its tables and keys (:func:`_check_keys`), merge the
+    overrides into the ``[study]`` values and check them (:func:`_merge_overrides`,
+    :func:`_check_study_values`), build the ``[config]`` and the ``[sweep]``, find
+    the files it names, and check the installs against the plan.
 
     Args:
         path: The TOML study file.
@@ -318,6 +252,43 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
     """
     path = Path(path)
     where = str(path)
+    raw = _read_toml(path)
+    study_raw, config_raw = _check_keys(raw, where)
+    v = _merge_overrides(study_raw, overrides, path)
+    _check_study_values(v)
+    config = _build_config(config_raw, where)
+    sweep = parse_sweep(raw["sweep"], config, v.values["seed"], where) if "sweep" in raw else None
+    script = _named_file(v, "script", path)
+    noise_params = _named_file(v, "noise_params", path)
+    if noise_params is not None:
+        try:
+            NoiseModelParams.load_json(noise_params)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            v.bad("noise_params", f"is not a camera-model parameter file ({' '.join(str(exc).split())})")
+    try:
+        plan = resolve_plan(script, config.gravity_scale)
+    except ValueError as exc:  # ScriptError: the message names the install and the reason
+        raise StudyError(f"{where}: [study] script: {exc}") from None
+    except OSError as exc:
+        raise StudyError(f"{where}: [study] script: cannot read {script}: {exc.strerror or exc}") from None
+    spec = _select_installs(v, plan)
+    values = v.values
+    return Study(
+        name=values["name"], description=values["description"], seed=values["seed"],
+        episodes=values["episodes"], installs=spec, backend=values["backend"],
+        batch_size=values["batch_size"], script=script, config=config, path=path,
+        overrides=tuple((k, v.given[k]) for k in OVERRIDE_FLAGS if k in v.given), sweep=sweep,
+        noise_params=noise_params)
+
+
+def _read_toml(path: Path) -> dict:
+    """The study file as :mod:`tomllib` reads it, after the size and depth limits.
+
+    Raises:
+        StudyError: For a missing, unreadable, oversized, too deeply nested or
+            non-UTF-8 file, or a TOML syntax error (with its line).
+    """
+    where = str(path)
     try:
         with open(path, "rb") as fh:
             data = fh.read(MAX_FILE_BYTES + 1)
@@ -330,7 +301,7 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
             line = text.count("\n", 0, deep.start()) + 1
             raise StudyError(f"{where}: line {line}: a dotted key or table header of more than "
                              f"{MAX_KEY_DEPTH} levels; a study file needs at most 2 ([sweep.factors])")
-        raw = tomllib.loads(text)
+        return tomllib.loads(text)
     except StudyError:
         raise
     except FileNotFoundError:
@@ -350,22 +321,30 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
         # The reader's own limits, e.g. an integer of more than 4300 digits.
         raise StudyError(f"{where}: invalid TOML: {' '.join(str(exc).split())}") from None
 
+
+def _check_keys(raw: dict, where: str) -> tuple[dict, dict]:
+    """The ``[study]`` and ``[config]`` tables, once every table and key is known.
+
+    Raises:
+        StudyError: For an unknown table or key (with the closest valid name), a
+            table written as a value, or a key above the first table header.
+    """
     def fail(msg: str):
         raise StudyError(f"{where}: {msg}")
 
-    cfg_types = _config_types()
+    cfg_types = config_types()
     for table, value in raw.items():
         if table in TABLES and isinstance(value, dict):
             continue
         if table in TABLES:
-            fail(f"{table} = {_show(value)} must be a table: write [{table}] on its own line above its keys")
+            fail(f"{table} = {show(value)} must be a table: write [{table}] on its own line above its keys")
         # A key written above the first table header lands at the top level.
         if table in STUDY_DEFAULTS:
             fail(f"key {table!r} is outside any table; put it under [study]")
         if table in cfg_types:
             fail(f"key {table!r} is outside any table; put it under [config]")
-        fail(_unknown(f"unknown table [{_key(table)}]", _suggest(table, TABLES),
-                      "the tables are [study], [config] and [sweep]"))
+        fail(unknown_message(f"unknown table [{key_text(table)}]", suggest(table, TABLES),
+                             "the tables are [study], [config] and [sweep]"))
 
     study_raw = dict(raw.get("study", {}))
     config_raw = dict(raw.get("config", {}))
@@ -373,16 +352,48 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
         if key not in STUDY_DEFAULTS:
             # A misplaced key is more likely than a typo when the name is exact elsewhere.
             hint = (f"{key!r} is an EpisodeConfig field: put it under [config]" if key in cfg_types
-                    else _suggest(key, STUDY_DEFAULTS))
-            fail(_unknown(f"unknown key [study] {_key(key)}", hint, f"allowed keys: {', '.join(STUDY_DEFAULTS)}"))
+                    else suggest(key, STUDY_DEFAULTS))
+            fail(unknown_message(f"unknown key [study] {key_text(key)}", hint,
+                                 f"allowed keys: {', '.join(STUDY_DEFAULTS)}"))
     for key in config_raw:
         if key not in cfg_types:
             hint = (f"{key!r} belongs under [study]" if key in STUDY_DEFAULTS
-                    else _suggest(key, cfg_types))
-            fail(_unknown(f"unknown key [config] {_key(key)}: not an EpisodeConfig field", hint,
-                          "studies/README.md lists them all"))
+                    else suggest(key, cfg_types))
+            fail(unknown_message(f"unknown key [config] {key_text(key)}: not an EpisodeConfig field", hint,
+                                 "studies/README.md lists them all"))
+    return study_raw, config_raw
 
-    # Merge the overrides; remember which values came from where for the messages.
+
+@dataclasses.dataclass(frozen=True)
+class _StudyValues:
+    """The ``[study]`` values with the overrides merged, and where each came from.
+
+    Attributes:
+        values: Every ``[study]`` key -> its value (file, override or default).
+        given: The keys that came from the command line, with their values.
+        in_file: The keys the file's ``[study]`` table sets.
+        where: The study file, for the messages.
+    """
+
+    values: dict[str, Any]
+    given: dict[str, Any]
+    in_file: frozenset[str]
+    where: str
+
+    def bad(self, key: str, why: str):
+        """Raise the StudyError for ``key``: the option's name for an override, else the file's key."""
+        label = OVERRIDE_FLAGS[key] if key in self.given else f"[study] {key} ="
+        msg = f"{label} {show(self.values[key])} {why}"
+        # An override's message does not start with the file name: the file is fine.
+        raise StudyError(msg if key in self.given else f"{self.where}: {msg}")
+
+
+def _merge_overrides(study_raw: dict, overrides: Mapping[str, Any] | None, path: Path) -> _StudyValues:
+    """Defaults, then the file's ``[study]``, then the non-``None`` overrides.
+
+    Raises:
+        StudyError: For an override key that is not in :data:`OVERRIDE_FLAGS`.
+    """
     given: dict[str, Any] = {}
     for key, value in (overrides or {}).items():
         if key not in OVERRIDE_FLAGS:
@@ -390,101 +401,99 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
         if value is not None:
             given[key] = value
     values = {**STUDY_DEFAULTS, "name": path.stem, **study_raw, **given}
+    return _StudyValues(values, given, frozenset(study_raw), str(path))
 
-    def label(key: str) -> str:
-        return OVERRIDE_FLAGS[key] if key in given else f"[study] {key} ="
 
-    def bad(key: str, why: str):
-        # An override's message does not start with the file name: the file is fine.
-        msg = f"{label(key)} {_show(values[key])} {why}"
-        raise StudyError(msg if key in given else f"{where}: {msg}")
+#: ``[study]`` keys -> the types their values may have.
+_STUDY_TYPES = {"name": str, "description": str, "seed": int, "episodes": int, "installs": (str, int, list),
+                "backend": str, "batch_size": int, "script": str, "noise_params": str}
 
-    # Types first, so the range checks below can compare numbers.
-    study_types = {"name": str, "description": str, "seed": int, "episodes": int, "installs": (str, int, list),
-                   "backend": str, "batch_size": int, "script": str, "noise_params": str}
-    for key, want in study_types.items():
-        v = values[key]
+
+def _check_study_values(v: _StudyValues) -> None:
+    """The types of the ``[study]`` values, then their ranges (so the range checks compare numbers)."""
+    values = v.values
+    for key, want in _STUDY_TYPES.items():
+        value = values[key]
         if key == "installs":
-            if isinstance(v, bool) or not isinstance(v, want) or (
-                    isinstance(v, list) and not all(isinstance(n, int) and not isinstance(n, bool) for n in v)):
-                bad(key, 'must be a string such as "all" or "1-8,20" (or a list of install numbers)')
-            if isinstance(v, list) and not v:
-                bad(key, 'is an empty list; write installs = "all" for every install')
+            if isinstance(value, bool) or not isinstance(value, want) or (
+                    isinstance(value, list) and not all(isinstance(n, int) and not isinstance(n, bool)
+                                                        for n in value)):
+                v.bad(key, 'must be a string such as "all" or "1-8,20" (or a list of install numbers)')
+            if isinstance(value, list) and not value:
+                v.bad(key, 'is an empty list; write installs = "all" for every install')
             continue
-        if not _type_ok(v, want):
-            bad(key, f"must be {_TYPE_WORDS[want]}")
+        if not type_ok(value, want):
+            v.bad(key, f"must be {TYPE_WORDS[want]}")
 
     if not NAME_PATTERN.fullmatch(values["name"]):
         # Without a name key the name is the file's stem: say so, or the message is a puzzle.
-        origin = "" if "name" in study_raw else " (taken from the file name; set name = \"...\" in [study])"
-        bad("name", "must be a non-empty name of letters, digits, '_', '-' or '.' (it names the results "
-                    f"directory), starting with a letter or digit{origin}")
+        origin = "" if "name" in v.in_file else " (taken from the file name; set name = \"...\" in [study])"
+        v.bad("name", "must be a non-empty name of letters, digits, '_', '-' or '.' (it names the results "
+                      f"directory), starting with a letter or digit{origin}")
     if values["episodes"] < 1:
-        bad("episodes", "must be at least 1 (episodes per install)")
+        v.bad("episodes", "must be at least 1 (episodes per install)")
     if not 1 <= values["batch_size"] <= MAX_BATCH_SIZE:
-        bad("batch_size", f"must be from 1 to {MAX_BATCH_SIZE}")
+        v.bad("batch_size", f"must be from 1 to {MAX_BATCH_SIZE}")
     if not 0 <= values["seed"] <= MAX_SEED:
-        bad("seed", f"must be from 0 to {MAX_SEED} (2**31 - 1)")
+        v.bad("seed", f"must be from 0 to {MAX_SEED} (2**31 - 1)")
     if values["backend"] not in BACKENDS:
-        bad("backend", f"is not a backend; choose one of {', '.join(repr(b) for b in BACKENDS)}")
+        v.bad("backend", f"is not a backend; choose one of {', '.join(repr(b) for b in BACKENDS)}")
 
-    # [config]: the types here (EpisodeConfig's own checks assume numbers are numbers
-    # and would call relieve_roll = "yes" "not a finite number"), the ranges there.
+
+def _build_config(config_raw: dict, where: str) -> EpisodeConfig:
+    """The ``[config]`` table as an EpisodeConfig.
+
+    The types are checked here (EpisodeConfig's own checks assume numbers are
+    numbers and would call relieve_roll = "yes" "not a finite number"), the ranges
+    by EpisodeConfig.
+
+    Raises:
+        StudyError: For a value of the wrong type, or one EpisodeConfig rejects.
+    """
+    cfg_types = config_types()
     cfg_values: dict[str, Any] = {}
-    for key, v in config_raw.items():
+    for key, value in config_raw.items():
         want = cfg_types[key]
-        if want in _TYPE_WORDS and not _type_ok(v, want):
-            default = _config_defaults()[key]
-            fail(f"[config] {key} = {_show(v)} must be {_TYPE_WORDS[want]} (default: {key} = {toml_value(default)})")
+        if want in TYPE_WORDS and not type_ok(value, want):
+            default = config_defaults()[key]
+            raise StudyError(f"{where}: [config] {key} = {show(value)} must be {TYPE_WORDS[want]} "
+                             f"(default: {key} = {toml_value(default)})")
         # TOML "speed = 1" is an integer; keep float fields floats, as their defaults are.
-        if want is float and _to_float(v) is None:
-            fail(f"[config] {key} = {_show(v)} is too large: it must be a finite number")
-        cfg_values[key] = float(v) if want is float else v
+        if want is float and to_float(value) is None:
+            raise StudyError(f"{where}: [config] {key} = {show(value)} is too large: it must be a finite number")
+        cfg_values[key] = float(value) if want is float else value
     try:
-        config = EpisodeConfig(**cfg_values)
+        return EpisodeConfig(**cfg_values)
     except (ValueError, TypeError) as exc:
-        fail(f"[config] {exc}")
+        raise StudyError(f"{where}: [config] {exc}") from None
 
-    sweep = None
-    if "sweep" in raw:
-        from asal_batch.study.sweep import parse_sweep
 
-        sweep = parse_sweep(raw["sweep"], config, values["seed"], where)
+def _named_file(v: _StudyValues, key: str, path: Path) -> Path | None:
+    """The absolute path of the file a ``[study]`` key names (relative to the study file), or ``None``.
 
-    script = None
-    if values["script"].strip():
-        try:
-            script = (path.parent / values["script"]).resolve()
-            is_file = script.is_file()
-        except (OSError, ValueError) as exc:  # a NUL byte, a name too long for the file system
-            bad("script", f"is not a usable file name ({getattr(exc, 'strerror', None) or exc})")
-        if not is_file:
-            bad("script", f"is not a file (read relative to the study file: {script})")
-
-    noise_params = None
-    if values["noise_params"].strip():
-        try:
-            noise_params = (path.parent / values["noise_params"]).resolve()
-            is_file = noise_params.is_file()
-        except (OSError, ValueError) as exc:
-            bad("noise_params", f"is not a usable file name ({getattr(exc, 'strerror', None) or exc})")
-        if not is_file:
-            bad("noise_params", f"is not a file (read relative to the study file: {noise_params})")
-        from asal_batch.sensing import NoiseModelParams
-
-        try:
-            NoiseModelParams.load_json(noise_params)
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            bad("noise_params", f"is not a camera-model parameter file ({' '.join(str(exc).split())})")
-
+    Raises:
+        StudyError: For a name the file system cannot use, or one that is not a file.
+    """
+    if not v.values[key].strip():
+        return None
     try:
-        plan = resolve_plan(script, config.gravity_scale)
-    except ValueError as exc:  # ScriptError: the message names the install and the reason
-        fail(f"[study] script: {exc}")
-    except OSError as exc:
-        fail(f"[study] script: cannot read {script}: {exc.strerror or exc}")
+        named = (path.parent / v.values[key]).resolve()
+        is_file = named.is_file()
+    except (OSError, ValueError) as exc:  # a NUL byte, a name too long for the file system
+        v.bad(key, f"is not a usable file name ({getattr(exc, 'strerror', None) or exc})")
+    if not is_file:
+        v.bad(key, f"is not a file (read relative to the study file: {named})")
+    return named
 
-    spec = values["installs"]
+
+def _select_installs(v: _StudyValues, plan) -> str:
+    """The installs spec as text, once it names installs of ``plan`` and fits a point's episodes.
+
+    Raises:
+        StudyError: For a spec naming no install or one the plan lacks, or more
+            than :data:`MAX_EPISODES_PER_POINT` episodes a point.
+    """
+    spec = v.values["installs"]
     if isinstance(spec, list):
         spec = ",".join(str(n) for n in spec)
     spec = str(spec).strip() or "all"
@@ -492,23 +501,17 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
         # The plan expands a range into a list: "1-99999999999" must fail before that.
         outside = _install_outside(spec, len(plan))
         if outside is not None:
-            raise ValueError(f"install {_show(outside)} in {_show(spec)} does not exist; "
+            raise ValueError(f"install {show(outside)} in {show(spec)} does not exist; "
                              f"installs are 1..{len(plan)}")
         selected = plan.select(spec)
         if not selected:
             raise ValueError("it selects no install")
     except ValueError as exc:
-        bad("installs", f"does not name installs of the plan: {exc}")
-    if len(selected) * values["episodes"] > MAX_EPISODES_PER_POINT:
-        bad("episodes", f"x {len(selected)} installs is more than {MAX_EPISODES_PER_POINT} episodes a study "
-                        "point (episode indices are 32-bit)")
-
-    return Study(
-        name=values["name"], description=values["description"], seed=values["seed"],
-        episodes=values["episodes"], installs=spec, backend=values["backend"],
-        batch_size=values["batch_size"], script=script, config=config, path=path,
-        overrides=tuple((k, given[k]) for k in OVERRIDE_FLAGS if k in given), sweep=sweep,
-        noise_params=noise_params)
+        v.bad("installs", f"does not name installs of the plan: {exc}")
+    if len(selected) * v.values["episodes"] > MAX_EPISODES_PER_POINT:
+        v.bad("episodes", f"x {len(selected)} installs is more than {MAX_EPISODES_PER_POINT} episodes a study "
+                          "point (episode indices are 32-bit)")
+    return spec
 
 
 def _install_outside(spec: str, n: int) -> int | None:
@@ -537,11 +540,7 @@ def config_field_docs() -> list[tuple[str, str, str]]:
     cites its paper section or says it is a choice; ``studies/README.md`` is kept
     in step with this list (``tests/test_study.py`` checks it).
     """
-    import inspect
-
-    import asal_batch.episode as episode
-
-    src = inspect.getsource(episode.EpisodeConfig)
+    src = inspect.getsource(episode_module.EpisodeConfig)
     comments = {}
     for line in src.splitlines():
         m = re.match(r"\s+(\w+): [\w\[\], |]+ = .*?#\s*(.*)$", line)

@@ -43,16 +43,24 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import hashlib
+import json
 import logging
 import os
 import re
 import signal
+import socket
 import sys
 import tempfile
 import threading
 import uuid
 from collections.abc import Callable, Iterable
 from typing import Any
+
+import numpy as np
+
+from asal_batch.study.config import load_study, resolve_plan
+from asal_batch.study.store import MANIFEST, study_hash, write_part_file
+from asal_batch.study.sweep import point_configs
 
 #: Seconds to wait for a scheduler to answer before ``--cluster`` fails.
 CONNECT_TIMEOUT_S = 10.0
@@ -71,6 +79,10 @@ _HOST_PORT = re.compile(r"(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(?P<port>
 
 class ClusterError(ValueError):
     """A cluster that cannot run the study: a bad or unreachable address, a worker failure."""
+
+
+class ClusterUnavailableError(ImportError):
+    """Dask distributed, which ``--cluster`` needs, is not installed (the message says how)."""
 
 
 # -- the address -------------------------------------------------------------------------
@@ -143,12 +155,12 @@ def import_distributed():
     """The ``distributed`` module.
 
     Raises:
-        ImportError: With the command that installs it.
+        ClusterUnavailableError: With the command that installs it.
     """
     try:
-        import distributed
+        import distributed  # an optional dependency: imported only when a cluster is used
     except ImportError as exc:
-        raise ImportError(f"--cluster needs Dask distributed, which is not installed ({exc}); "
+        raise ClusterUnavailableError(f"--cluster needs Dask distributed, which is not installed ({exc}); "
                           f"install it with: {INSTALL_HINT}") from None
     return distributed
 
@@ -193,8 +205,6 @@ def part_inputs(installs: Iterable[int], episodes_per_install: int, batch_size: 
     Raises:
         IndexError: When the point has no batch ``index``.
     """
-    import numpy as np
-
     rows = np.array([n - 1 for n in installs], np.int32)
     n = len(rows) * episodes_per_install
     start = index * batch_size
@@ -233,10 +243,6 @@ def _load(job: PartJob) -> _Loaded:
     with _LOCK:
         if key in _STUDIES:
             return _STUDIES[key]
-        from asal_batch.study.config import load_study
-        from asal_batch.study.store import study_hash
-        from asal_batch.study.sweep import point_configs
-
         fd, path = tempfile.mkstemp(suffix=".toml", prefix="asal-study-")
         try:
             with os.fdopen(fd, "w", encoding="utf-8") as fh:
@@ -254,8 +260,8 @@ def _runner(script, gravity_scale: float, study=None):
     key = (None if script is None else str(script), float(gravity_scale), noise)
     with _LOCK:
         if key not in _RUNNERS:
+            # Imported here: the runner loads MJX, which only a worker's first task needs.
             from asal_batch.runner import Runner
-            from asal_batch.study.config import resolve_plan
 
             params = study.camera_model() if study is not None else None
             _RUNNERS[key] = Runner(resolve_plan(script, gravity_scale), noise_params=params)
@@ -266,11 +272,6 @@ def _check_root(job: PartJob) -> None:
     """The results directory must be the run's, seen from this worker (a shared filesystem)."""
     if (job.root, job.study_hash) in _ROOTS:
         return
-    import json
-    import socket
-
-    from asal_batch.study.store import MANIFEST
-
     try:
         with open(os.path.join(job.root, MANIFEST), encoding="utf-8") as fh:
             held = json.load(fh).get("study_hash")
@@ -309,10 +310,6 @@ def run_part(job: PartJob, point: int, batch: int) -> dict:
 
 
 def _run_part(job: PartJob, point: int, batch: int) -> dict:
-    import socket
-
-    from asal_batch.study.store import write_part_file
-
     loaded = _load(job)
     if loaded.digest != job.study_hash:
         raise ClusterError(f"worker on {socket.gethostname()} resolves the study to hash {loaded.digest[:12]}, "
@@ -369,7 +366,7 @@ class StudyCluster:
             timeout: Seconds to wait for the scheduler (default :data:`CONNECT_TIMEOUT_S`).
 
         Raises:
-            ImportError: When Dask distributed is not installed (the message says how).
+            ClusterUnavailableError: When Dask distributed is not installed (the message says how).
             ClusterError: For a bad address, a scheduler that does not answer, or one
                 without workers.
         """

@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from asal_batch import constants as C
+from asal_batch.guidance.failure import FAILURE_MESSAGES
 
 #: Two-sided 95 % normal quantile.
 Z95 = 1.959963984540054
@@ -70,10 +71,7 @@ def wilson_interval(successes, n, z: float = Z95):
 
 
 def _failure_messages() -> dict[str, str]:
-    # Imported here: the enum lives with the (JAX) procedure, and the names are what
-    # the outcome table holds (lower case).
-    from asal_batch.guidance.procedure import FAILURE_MESSAGES
-
+    # The outcome table holds the failure names in lower case.
     return {f.name.lower(): msg for f, msg in FAILURE_MESSAGES.items()}
 
 
@@ -252,3 +250,31 @@ def summarize(df: pd.DataFrame, truss_installs: int = TRUSS_INSTALLS) -> str:
             f"  expected robot time per truss: {r.robot_time_per_truss_h:.2f} h",
         ]
     return "\n".join(lines) + "\n"
+
+
+def sweep_summary(df: pd.DataFrame, points: list[dict]) -> str:
+    """The summary of a run: :func:`summarize` for one point; per point for a sweep.
+
+    A sweep gets a table of the points first (overrides, episodes, success rate with
+    its Wilson interval), then the full summary of each point under its heading.
+
+    Args:
+        df: The outcome table of the run (with its ``point`` column).
+        points: Point index -> the EpisodeConfig fields it overrides
+            (:meth:`~asal_batch.study.config.Study.points`).
+
+    Returns:
+        The text ``asal-batch run`` prints and writes to ``summary.md``.
+    """
+    if len(points) == 1:
+        return summarize(df)
+    rows, blocks = [], []
+    for i, over in enumerate(points):
+        g = df[df["point"] == i]
+        desc = ", ".join(f"{k}={v!r}" for k, v in over.items())
+        k, n = int(g["success"].sum()), len(g)
+        lo, hi = wilson_interval(k, n)
+        rows.append(f"{i:>5}  {n:>8}  {100 * k / n:>8.1f}  [{100 * lo:5.1f}, {100 * hi:5.1f}]  {desc}")
+        blocks.append(f"== point {i}: {desc} ==\n{summarize(g.reset_index(drop=True))}")
+    head = f"{'point':>5}  {'episodes':>8}  {'success%':>8}  {'95% CI':>14}  overrides"
+    return "\n".join([f"study points: {len(points)}", head, *rows, ""]) + "\n" + "\n".join(blocks)

@@ -37,6 +37,18 @@ from typing import Any
 import numpy as np
 
 from asal_batch.episode import EpisodeConfig
+from asal_batch.study.schema import (
+    TYPE_WORDS,
+    StudyError,
+    config_types,
+    key_text,
+    show,
+    suggest,
+    to_float,
+    toml_value,
+    type_ok,
+    unknown_message,
+)
 
 #: Sweep methods: ``grid`` takes value lists, the others ``{ low, high }`` ranges.
 METHODS = ("grid", "random", "lhs", "sobol")
@@ -65,8 +77,6 @@ class Sweep:
 
     def to_toml(self) -> list[str]:
         """The lines of the ``[sweep]`` table (see :meth:`Study.to_toml`)."""
-        from asal_batch.study.config import toml_value
-
         lines = ["[sweep]", f"method = {toml_value(self.method)}"]
         if self.points is not None:
             lines.append(f"points = {self.points}")
@@ -94,92 +104,102 @@ def parse_sweep(raw: Any, base: EpisodeConfig, seed: int, where: str) -> Sweep:
     Raises:
         StudyError: Naming the key, the bad value and what is allowed.
     """
-    from asal_batch.study.config import (
-        _TYPE_WORDS,
-        StudyError,
-        _config_types,
-        _key,
-        _show,
-        _suggest,
-        _to_float,
-        _type_ok,
-        _unknown,
-    )
-
     def fail(msg: str):
         raise StudyError(f"{where}: [sweep] {msg}")
 
-    if not isinstance(raw, dict):
-        fail("must be a table: write [sweep] on its own line above its keys")
-    for key in raw:
-        if key not in SWEEP_KEYS:
-            fail(_unknown(f"unknown key {_key(key)}", _suggest(key, SWEEP_KEYS),
-                          f"allowed keys: {', '.join(SWEEP_KEYS)}"))
-    method = raw.get("method", "grid")
-    if method not in METHODS:
-        fail(f"method = {_show(method)} is not a sweep method; choose one of {', '.join(repr(m) for m in METHODS)}")
-    points = raw.get("points")
-    if method == "grid":
-        if points is not None:
-            fail(f"points = {_show(points)} is only for the sampled methods ({', '.join(SAMPLED)}); "
-                 "a grid runs every combination of the factor lists")
-    else:
-        if points is None:
-            fail(f"points is missing: method = {method!r} needs the number of points to draw, e.g. points = 16")
-        if isinstance(points, bool) or not isinstance(points, int) or not 1 <= points <= MAX_POINTS:
-            fail(f"points = {_show(points)} must be an integer from 1 to {MAX_POINTS}")
-    factors_raw = raw.get("factors")
-    if not isinstance(factors_raw, dict) or not factors_raw:
-        fail("needs a [sweep.factors] table with at least one EpisodeConfig field, "
-             'e.g. lighting = ["fixed", "variable"]')
-
-    types = _config_types()
+    method, points, factors_raw = _check_table(raw, fail)
+    types = config_types()
     factors = []
     for name, spec in factors_raw.items():
         if name not in types:
-            fail(_unknown(f"unknown factor {_key(name)}: not an EpisodeConfig field", _suggest(name, types),
-                          "studies/README.md lists them all"))
-        want = types[name]
-        label = f"factors.{name} = {_show(spec)}"
+            fail(unknown_message(f"unknown factor {key_text(name)}: not an EpisodeConfig field",
+                                 suggest(name, types), "studies/README.md lists them all"))
         if method == "grid":
-            if not isinstance(spec, list):
-                fail(f"{label} must be a list of values for method = \"grid\", e.g. {name} = [..., ...]")
-            if not spec:
-                fail(f"{label} is an empty list; give at least one value")
-            values = []
-            for v in spec:
-                if want in _TYPE_WORDS and not _type_ok(v, want):
-                    fail(f"{label}: value {_show(v)} must be {_TYPE_WORDS[want]}")
-                if want is float and _to_float(v) is None:
-                    fail(f"{label}: value {_show(v)} is too large: it must be a finite number")
-                values.append(float(v) if want is float else v)
-            if len(set(map(repr, values))) != len(values):
-                fail(f"{label} repeats a value; each grid value is one study point")
-            factors.append((name, tuple(values)))
+            factors.append((name, _grid_values(name, spec, types[name], fail)))
         else:
-            if not isinstance(spec, dict) or set(spec) != {"low", "high"}:
-                fail(f"{label} must be a range {{ low = ..., high = ... }} for method = {method!r}")
-            if want not in (int, float):
-                fail(f"{label}: {name} is not a number ({_TYPE_WORDS.get(want, want)}); "
-                     "only number fields can be sampled: use method = \"grid\" with a list")
-            low, high = spec["low"], spec["high"]
-            for k, v in (("low", low), ("high", high)):
-                if not _type_ok(v, float) or _to_float(v) is None or not math.isfinite(v):
-                    fail(f"{label}: {k} = {_show(v)} must be a finite number")
-            if low >= high:
-                fail(f"{label}: low must be less than high")
-            factors.append((name, (float(low), float(high)) if want is float else (low, high)))
-
+            factors.append((name, _range_ends(name, spec, types[name], method, fail)))
     sweep = Sweep(method=method, points=points if method != "grid" else None, factors=tuple(factors))
     # Counted, not expanded: a grid of eight 10-value factors has 10**8 points.
     n = math.prod(len(v) for _, v in sweep.factors) if method == "grid" else points
     if n > MAX_POINTS:
         fail(f"expands to {n} points, more than {MAX_POINTS}; reduce the factor lists")
-    # Check every point (and, for ranges, both ends, which a sample may miss) against
-    # EpisodeConfig's rules now: a bad point found after hours of running costs the hours.
-    # The ends come first: a bad range is the mistake to name, not the sample it spoiled.
+    _check_points(sweep, base, seed, fail)
+    return sweep
+
+
+def _check_table(raw: Any, fail) -> tuple[str, Any, dict]:
+    """The ``[sweep]`` keys, method and point count: ``(method, points, factors table)``."""
+    if not isinstance(raw, dict):
+        fail("must be a table: write [sweep] on its own line above its keys")
+    for key in raw:
+        if key not in SWEEP_KEYS:
+            fail(unknown_message(f"unknown key {key_text(key)}", suggest(key, SWEEP_KEYS),
+                                 f"allowed keys: {', '.join(SWEEP_KEYS)}"))
+    method = raw.get("method", "grid")
+    if method not in METHODS:
+        fail(f"method = {show(method)} is not a sweep method; choose one of {', '.join(repr(m) for m in METHODS)}")
+    points = raw.get("points")
+    if method == "grid":
+        if points is not None:
+            fail(f"points = {show(points)} is only for the sampled methods ({', '.join(SAMPLED)}); "
+                 "a grid runs every combination of the factor lists")
+    else:
+        if points is None:
+            fail(f"points is missing: method = {method!r} needs the number of points to draw, e.g. points = 16")
+        if isinstance(points, bool) or not isinstance(points, int) or not 1 <= points <= MAX_POINTS:
+            fail(f"points = {show(points)} must be an integer from 1 to {MAX_POINTS}")
+    factors_raw = raw.get("factors")
+    if not isinstance(factors_raw, dict) or not factors_raw:
+        fail("needs a [sweep.factors] table with at least one EpisodeConfig field, "
+             'e.g. lighting = ["fixed", "variable"]')
+    return method, points, factors_raw
+
+
+def _grid_values(name: str, spec: Any, want: type, fail) -> tuple:
+    """The checked value list of one grid factor (float fields as floats)."""
+    label = f"factors.{name} = {show(spec)}"
+    if not isinstance(spec, list):
+        fail(f"{label} must be a list of values for method = \"grid\", e.g. {name} = [..., ...]")
+    if not spec:
+        fail(f"{label} is an empty list; give at least one value")
+    values = []
+    for v in spec:
+        if want in TYPE_WORDS and not type_ok(v, want):
+            fail(f"{label}: value {show(v)} must be {TYPE_WORDS[want]}")
+        if want is float and to_float(v) is None:
+            fail(f"{label}: value {show(v)} is too large: it must be a finite number")
+        values.append(float(v) if want is float else v)
+    if len(set(map(repr, values))) != len(values):
+        fail(f"{label} repeats a value; each grid value is one study point")
+    return tuple(values)
+
+
+def _range_ends(name: str, spec: Any, want: type, method: str, fail) -> tuple:
+    """The checked ``(low, high)`` of one sampled factor (float fields as floats)."""
+    label = f"factors.{name} = {show(spec)}"
+    if not isinstance(spec, dict) or set(spec) != {"low", "high"}:
+        fail(f"{label} must be a range {{ low = ..., high = ... }} for method = {method!r}")
+    if want not in (int, float):
+        fail(f"{label}: {name} is not a number ({TYPE_WORDS.get(want, want)}); "
+             "only number fields can be sampled: use method = \"grid\" with a list")
+    low, high = spec["low"], spec["high"]
+    for k, v in (("low", low), ("high", high)):
+        if not type_ok(v, float) or to_float(v) is None or not math.isfinite(v):
+            fail(f"{label}: {k} = {show(v)} must be a finite number")
+    if low >= high:
+        fail(f"{label}: low must be less than high")
+    return (float(low), float(high)) if want is float else (low, high)
+
+
+def _check_points(sweep: Sweep, base: EpisodeConfig, seed: int, fail) -> None:
+    """Every point (and, for ranges, both ends) must be a configuration EpisodeConfig accepts.
+
+    Checked while the file loads: a bad point found after hours of running costs the
+    hours. The ends come first, because a sample may miss them and a bad range is the
+    mistake to name, not the sample it spoiled.
+    """
     candidates: list = []
-    if method != "grid":
+    if sweep.method != "grid":
         candidates += [("low end", {f: lh[0] for f, lh in sweep.factors}),
                        ("high end", {f: lh[1] for f, lh in sweep.factors})]
     candidates += list(enumerate(_raw_points(sweep, seed)))
@@ -189,13 +209,10 @@ def parse_sweep(raw: Any, base: EpisodeConfig, seed: int, where: str) -> Sweep:
         except (ValueError, TypeError) as exc:
             what = f"point {index}" if isinstance(index, int) else f"the {index} of the ranges"
             fail(f"{what} ({_describe(over)}) is not a valid configuration: {exc}")
-    return sweep
 
 
 def _describe(over: dict) -> str:
-    from asal_batch.study.config import _show
-
-    return ", ".join(f"{k} = {_show(v)}" for k, v in over.items())
+    return ", ".join(f"{k} = {show(v)}" for k, v in over.items())
 
 
 def _raw_points(sweep: Sweep, seed: int) -> list[dict]:

@@ -1,4 +1,4 @@
-"""Geometry of the 102-strut planar tetrahedral truss (paper §1.2, FACTS.md).
+"""Geometry of the 102-strut planar tetrahedral truss (paper §1.2; the layout is a choice).
 
 The top layer is a two-ring hexagonal patch of a triangular lattice (19 nodes,
 42 struts). Bottom nodes sit under the centroids of the patch's upward-pointing
@@ -116,6 +116,64 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
+def _ring_angle(xy: np.ndarray) -> tuple[float, float]:
+    """Sort key of a lattice point: ring (radius), then angle."""
+    rad = round(float(np.hypot(*xy)), 9)
+    ang = math.atan2(xy[1], xy[0]) % (2 * math.pi)
+    return (rad, round(ang, 9))
+
+
+def _lattice_nodes(rings: int) -> tuple[list[np.ndarray], list[tuple[np.ndarray, list[int]]]]:
+    """Node positions of both layers in units of the strut length (x, y).
+
+    Returns:
+        ``(top_xy, bottom)``: the top layer's points, ordered by ring then by angle
+        (so T0 is the centre and T1..T6 the first ring), and the bottom nodes as
+        ``(xy, corner top-node ids)`` at the centroids of the upward triangles.
+    """
+    e1 = np.array([1.0, 0.0])
+    e2 = np.array([0.5, math.sqrt(3.0) / 2.0])
+    # Top layer: axial lattice coordinates inside the hexagon.
+    axial = [
+        (q, r)
+        for q in range(-rings, rings + 1)
+        for r in range(-rings, rings + 1)
+        if abs(q) <= rings and abs(r) <= rings and abs(q + r) <= rings
+    ]
+    top_xy = sorted((q * e1 + r * e2 for q, r in axial), key=_ring_angle)
+    top_key = {tuple(np.round(p, 9)): i for i, p in enumerate(top_xy)}
+    # Bottom layer: centroids of upward triangles p, p+e1, p+e2 in the patch.
+    tris = []
+    for q, r in axial:
+        corners = [(q, r), (q + 1, r), (q, r + 1)]
+        if all(c in set(axial) for c in corners):
+            tris.append([top_key[tuple(np.round(c[0] * e1 + c[1] * e2, 9))] for c in corners])
+    bottom = sorted(
+        ((np.mean([top_xy[i] for i in tri], axis=0), tri) for tri in tris),
+        key=lambda t: _ring_angle(t[0]),
+    )
+    return top_xy, bottom
+
+
+def _strut_pairs(pos: np.ndarray, n_top: int, bottom: list, length: float) -> list[tuple[int, int, str]]:
+    """Node pairs and layers of all struts: top-layer and bottom-layer neighbours one
+    strut length apart, then each bottom node to the corners of its triangle."""
+    pairs: list[tuple[int, int, str]] = []
+    for i in range(n_top):
+        for j in range(i + 1, n_top):
+            if abs(np.linalg.norm(pos[i] - pos[j]) - length) < 1e-9:
+                pairs.append((i, j, "top"))
+    nb = len(bottom)
+    for i in range(nb):
+        for j in range(i + 1, nb):
+            if abs(np.linalg.norm(pos[n_top + i] - pos[n_top + j]) - length) < 1e-9:
+                pairs.append((n_top + i, n_top + j, "bottom"))
+    for b, (_, tri) in enumerate(bottom):
+        for t in sorted(tri):
+            pairs.append((n_top + b, t, "core"))
+    return pairs
+
+
 class Truss:
     """Nodes, struts, receptacles and insertion frames of the truss.
 
@@ -132,35 +190,7 @@ class Truss:
         """
         self.length = float(length)
         self.depth = self.length * math.sqrt(2.0 / 3.0)
-        e1 = np.array([1.0, 0.0])
-        e2 = np.array([0.5, math.sqrt(3.0) / 2.0])
-
-        # Top layer: axial lattice coordinates inside the hexagon, ordered by ring
-        # then by angle, so T0 is the centre and T1..T6 the first ring.
-        axial = [
-            (q, r)
-            for q in range(-rings, rings + 1)
-            for r in range(-rings, rings + 1)
-            if abs(q) <= rings and abs(r) <= rings and abs(q + r) <= rings
-        ]
-
-        def ring_angle(xy: np.ndarray) -> tuple[float, float]:
-            rad = round(float(np.hypot(*xy)), 9)
-            ang = math.atan2(xy[1], xy[0]) % (2 * math.pi)
-            return (rad, round(ang, 9))
-
-        top_xy = sorted((q * e1 + r * e2 for q, r in axial), key=ring_angle)
-        top_key = {tuple(np.round(p, 9)): i for i, p in enumerate(top_xy)}
-        # Bottom layer: centroids of upward triangles p, p+e1, p+e2 in the patch.
-        tris = []
-        for q, r in axial:
-            corners = [(q, r), (q + 1, r), (q, r + 1)]
-            if all(c in set(axial) for c in corners):
-                tris.append([top_key[tuple(np.round(c[0] * e1 + c[1] * e2, 9))] for c in corners])
-        bottom = sorted(
-            ((np.mean([top_xy[i] for i in tri], axis=0), tri) for tri in tris),
-            key=lambda t: ring_angle(t[0]),
-        )
+        top_xy, bottom = _lattice_nodes(rings)
         n_top = len(top_xy)
         xyz = [np.array([p[0], p[1], 1.0]) for p in top_xy]  # z in units of depth
         xyz += [np.array([p[0], p[1], 0.0]) for p, _ in bottom]
@@ -171,20 +201,7 @@ class Truss:
         self.node_pos.setflags(write=False)
         self.node_names = [f"T{i}" for i in range(n_top)] + [f"B{i}" for i in range(len(bottom))]
         self.node_layer = ["top"] * n_top + ["bottom"] * len(bottom)
-
-        pairs: list[tuple[int, int, str]] = []
-        for i in range(n_top):
-            for j in range(i + 1, n_top):
-                if abs(np.linalg.norm(pos[i] - pos[j]) - self.length) < 1e-9:
-                    pairs.append((i, j, "top"))
-        nb = len(bottom)
-        for i in range(nb):
-            for j in range(i + 1, nb):
-                if abs(np.linalg.norm(pos[n_top + i] - pos[n_top + j]) - self.length) < 1e-9:
-                    pairs.append((n_top + i, n_top + j, "bottom"))
-        for b, (_, tri) in enumerate(bottom):
-            for t in sorted(tri):
-                pairs.append((n_top + b, t, "core"))
+        pairs = _strut_pairs(pos, n_top, bottom, self.length)
         self.struts = [
             Strut(k, f"{self.node_names[a]}-{self.node_names[b]}", a, b, layer)
             for k, (a, b, layer) in enumerate(pairs)

@@ -223,6 +223,100 @@ def _movable(comp: np.ndarray, grav: np.ndarray) -> int | None:
     return int(np.argmax(stiff))
 
 
+def _separation_case(truss, sid: int, recs: list, defl: StepDeflection, gravity_scale: float):
+    """Scenario, movable and fixed receptacle indices, separation error and sag of a
+    two-receptacle install.
+
+    Returns:
+        ``(scenario, m, sep_err, sag)``: ``m`` the index of the movable receptacle
+        in ``recs`` (None if both are held).
+    """
+    _, rot, _, _ = truss.insertion_frame(sid)
+    p = np.stack([r.groove_centre for r in recs]) + gravity_scale * defl.gravity
+    d = p[1] - p[0]
+    d_plane = d - np.dot(d, rot[:, 2]) * rot[:, 2]
+    sep_err = float(np.linalg.norm(d_plane) - C.END_EFFECTOR_LENGTH)
+    m = _movable(defl.compliance, defl.gravity)
+    sag = 0.0
+    if m is not None:
+        sag = float(-gravity_scale * defl.gravity[m, 2])
+    tol = C.DIRECT_SEPARATION_TOLERANCE_IN * C.INCH
+    if sep_err > tol:
+        scenario = Scenario.GREATER
+    elif sep_err < -tol:
+        scenario = Scenario.LESS
+    else:
+        scenario = Scenario.DIRECT
+    return scenario, m, sep_err, sag
+
+
+def _check_complete(truss: Truss, seen: dict[int, int], present: list[int], refs: list[str], source: str) -> None:
+    """Raise :class:`ScriptError` if the script leaves nodes unconnected or struts out."""
+    missing = [truss.struts[k].name for k in range(truss.n_struts) if k not in seen]
+    never = [truss.node_names[n] for n in range(truss.n_nodes) if n not in present]
+    if never:
+        raise ScriptError(f"{source}: node(s) {', '.join(never)} are never connected: the script ends "
+                          f"after install {len(refs)} without them")
+    if missing:
+        raise ScriptError(f"{source}: the script ends after install {len(refs)} without strut(s) "
+                          f"{', '.join(missing[:8])}{' ...' if len(missing) > 8 else ''}; every strut "
+                          f"of the truss is installed exactly once")
+
+
+def _strut_of(truss: Truss, ref: str, number: int, seen: dict[int, int], present: list[int], source: str) -> int:
+    """The strut id of install ``number``, checked: known, not installed yet, and
+    joining at least one node already in place."""
+    try:
+        sid = truss.strut_id(ref)
+    except KeyError as exc:
+        raise ScriptError(f"{source}: install {number}: {exc.args[0]}") from None
+    s = truss.struts[sid]
+    if sid in seen:
+        raise ScriptError(f"{source}: install {number} ({s.name}): strut already installed at "
+                          f"install {seen[sid]}")
+    if not (s.node_a in present or s.node_b in present):
+        raise ScriptError(
+            f"{source}: install {number} ({s.name}): neither node {truss.node_names[s.node_a]} nor "
+            f"{truss.node_names[s.node_b]} is on the structure yet; a strut is installed into at "
+            f"least one node already in place (a strut before its supports)")
+    return sid
+
+
+def _resolve_install(truss: Truss, number: int, sid: int, installed: list[int], present: list[int],
+                     gravity_scale: float, source: str) -> Install:
+    """One install of the script, against the structure built before it."""
+    s = truss.struts[sid]
+    has_a, has_b = s.node_a in present, s.node_b in present
+    _, _, left, right = truss.insertion_frame(sid)
+    if has_a and has_b:
+        rec_nodes = (left, right)
+        new_node = None
+    else:
+        rec_nodes = (s.node_a if has_a else s.node_b,)
+        new_node = s.node_b if has_a else s.node_a
+    recs = [truss.receptacle(sid, n) for n in rec_nodes]
+    defl = step_deflection(truss, number, installed, present, recs)
+    pre = tuple(k for k in installed if {truss.struts[k].node_a, truss.struts[k].node_b} & set(rec_nodes))
+    movable = fixed = None
+    sep_err = 0.0
+    sag = 0.0
+    if new_node is None:
+        scenario, m, sep_err, sag = _separation_case(truss, sid, recs, defl, gravity_scale)
+        if m is not None:
+            movable, fixed = rec_nodes[m], rec_nodes[1 - m]
+        if scenario is not Scenario.DIRECT and movable is None:
+            raise ScriptError(f"{source}: install {number} ({s.name}): separation is off by "
+                              f"{C.inches(sep_err):+.2f} in but neither receptacle can move")
+    else:
+        scenario = Scenario.SINGLE
+    return Install(
+        number=number, strut=sid, name=s.name, layer=s.layer, left_node=left, right_node=right,
+        receptacle_nodes=rec_nodes, new_node=new_node, scenario=scenario, movable_node=movable,
+        fixed_node=fixed, separation_error=sep_err, movable_sag=sag, preinstalled=pre,
+        deflection=defl, gravity_scale=float(gravity_scale), vap_pose=truss.vap_pose(sid),
+        pose_e=truss.pose_e(sid), goal_pose=truss.goal_pose(sid))
+
+
 def resolve(refs: list[str] | None = None, truss: Truss | None = None, gravity_scale: float = 1.0,
             source: str = "script") -> AssemblyPlan:
     """Resolve a script against the truss and the gravity-deflection model.
@@ -251,74 +345,14 @@ def resolve(refs: list[str] | None = None, truss: Truss | None = None, gravity_s
     seen: dict[int, int] = {}
     installs = []
     for number, ref in enumerate(refs, start=1):
-        try:
-            sid = truss.strut_id(ref)
-        except KeyError as exc:
-            raise ScriptError(f"{source}: install {number}: {exc.args[0]}") from None
-        s = truss.struts[sid]
-        if sid in seen:
-            raise ScriptError(f"{source}: install {number} ({s.name}): strut already installed at "
-                              f"install {seen[sid]}")
-        has_a, has_b = s.node_a in present, s.node_b in present
-        if not (has_a or has_b):
-            raise ScriptError(
-                f"{source}: install {number} ({s.name}): neither node {truss.node_names[s.node_a]} nor "
-                f"{truss.node_names[s.node_b]} is on the structure yet; a strut is installed into at "
-                f"least one node already in place (a strut before its supports)")
-        _, _, left, right = truss.insertion_frame(sid)
-        if has_a and has_b:
-            rec_nodes = (left, right)
-            new_node = None
-        else:
-            rec_nodes = (s.node_a if has_a else s.node_b,)
-            new_node = s.node_b if has_a else s.node_a
-        recs = [truss.receptacle(sid, n) for n in rec_nodes]
-        defl = step_deflection(truss, number, installed, present, recs)
-        pre = tuple(k for k in installed if {truss.struts[k].node_a, truss.struts[k].node_b} & set(rec_nodes))
-        movable = fixed = None
-        sep_err = 0.0
-        sag = 0.0
-        if new_node is None:
-            _, rot, _, _ = truss.insertion_frame(sid)
-            p = np.stack([r.groove_centre for r in recs]) + gravity_scale * defl.gravity
-            d = p[1] - p[0]
-            d_plane = d - np.dot(d, rot[:, 2]) * rot[:, 2]
-            sep_err = float(np.linalg.norm(d_plane) - C.END_EFFECTOR_LENGTH)
-            m = _movable(defl.compliance, defl.gravity)
-            if m is not None:
-                movable, fixed = rec_nodes[m], rec_nodes[1 - m]
-                sag = float(-gravity_scale * defl.gravity[m, 2])
-            tol = C.DIRECT_SEPARATION_TOLERANCE_IN * C.INCH
-            if sep_err > tol:
-                scenario = Scenario.GREATER
-            elif sep_err < -tol:
-                scenario = Scenario.LESS
-            else:
-                scenario = Scenario.DIRECT
-            if scenario is not Scenario.DIRECT and movable is None:
-                raise ScriptError(f"{source}: install {number} ({s.name}): separation is off by "
-                                  f"{C.inches(sep_err):+.2f} in but neither receptacle can move")
-        else:
-            scenario = Scenario.SINGLE
-        installs.append(Install(
-            number=number, strut=sid, name=s.name, layer=s.layer, left_node=left, right_node=right,
-            receptacle_nodes=rec_nodes, new_node=new_node, scenario=scenario, movable_node=movable,
-            fixed_node=fixed, separation_error=sep_err, movable_sag=sag, preinstalled=pre,
-            deflection=defl, gravity_scale=float(gravity_scale), vap_pose=truss.vap_pose(sid),
-            pose_e=truss.pose_e(sid), goal_pose=truss.goal_pose(sid)))
+        sid = _strut_of(truss, ref, number, seen, present, source)
+        ins = _resolve_install(truss, number, sid, installed, present, gravity_scale, source)
+        installs.append(ins)
         seen[sid] = number
         installed.append(sid)
-        if new_node is not None:
-            present.append(new_node)
-    missing = [truss.struts[k].name for k in range(truss.n_struts) if k not in seen]
-    never = [truss.node_names[n] for n in range(truss.n_nodes) if n not in present]
-    if never:
-        raise ScriptError(f"{source}: node(s) {', '.join(never)} are never connected: the script ends "
-                          f"after install {len(refs)} without them")
-    if missing:
-        raise ScriptError(f"{source}: the script ends after install {len(refs)} without strut(s) "
-                          f"{', '.join(missing[:8])}{' ...' if len(missing) > 8 else ''}; every strut "
-                          f"of the truss is installed exactly once")
+        if ins.new_node is not None:
+            present.append(ins.new_node)
+    _check_complete(truss, seen, present, refs, source)
     return AssemblyPlan(truss, tuple(installs), source)
 
 

@@ -29,6 +29,9 @@ tell which is wanted).
 
 Frames: camera frame with OpenCV axes (x right, y down, z forward), metres;
 object frame = target frame (u, v, w = outward normal), origin the target centre.
+
+OpenCV is imported inside the functions that use it, so the parameters and
+expectations of this module load without it.
 """
 
 from __future__ import annotations
@@ -40,6 +43,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from asal_batch import constants as C
+from asal_batch import sensing as N
+from asal_batch.vision.projection import project_world
 
 #: Dot centres in the target frame (u, v, 0) [m], in TARGET_DOTS_IN order.
 OBJECT_POINTS = np.array([[u, v, 0.0] for u, v in C.TARGET_DOTS_IN]) * C.INCH
@@ -124,10 +129,9 @@ class PipelineParams:
             coverage; weighting above a high threshold is not, and it pulls
             the centroid toward the pixel grid (on the 12 mm left camera at
             7.5 in, where the node's lit struts lift Otsu's threshold to ~90
-            DN, a window of 2 px cut the pose spread 2.5x in y and z; 60
-            poses, seed 0, supersample 2). Other blobs within the window count
-            in it. choice: 2 (the shipped calibration is rendered with it; 0
-            is the threshold-weighted centroid of earlier versions).
+            DN, a window of 2 px cuts the pose spread 2.5x in y and z). Other
+            blobs within the window count in it. choice: 2 (the shipped
+            calibration is rendered with it).
     """
 
     min_threshold: float = 40.0
@@ -249,7 +253,7 @@ class PoseResult:
         position: Target centre in the camera frame (3,) [m] (solution 0;
             both solutions agree on it to within noise).
         angles: (roll, pitch, yaw) of each solution (2, 3) [rad], with the
-            convention of :func:`asal_batch.sensing.noise.target_angles`.
+            convention of :func:`asal_batch.sensing.target.target_angles`.
         angles_ambiguous: The two IPPE solutions fit about equally well
             (error ratio below ``ambiguity_ratio``): the angles are unreliable.
         threshold: Grey threshold used [DN].
@@ -285,7 +289,7 @@ class PoseResult:
         """The fields this result shares with the statistical model's output.
 
         For comparing rendered-image results with
-        :class:`asal_batch.sensing.noise.ImageObservation` (the calibration
+        :class:`asal_batch.sensing.observe.ImageObservation` (the calibration
         target): ``detected``, ``bled``, ``position`` (camera frame, m; NaN
         when not detected) and ``angles`` (IPPE solution 0, rad; NaN when not
         detected).
@@ -513,9 +517,45 @@ def estimate_pose(image: np.ndarray, lens: str = C.DEFAULT_LENS,
     if len(good) > params.max_blobs:
         good = sorted(good, key=lambda i: -blobs[i].area)[:params.max_blobs]
     plausible_rejects = [b for b in blobs if not b.accepted and b.reason != "small"]
+    patterns, fits = _disjoint_patterns(blobs, good, lens, params)
+    res.patterns = patterns
 
-    # Every 5-subset that reads as the pattern, scored by its planar-pose fit;
-    # then the best-fitting disjoint ones are kept (a dot belongs to one target).
+    if not patterns:
+        if res.saturated:
+            res.status = "bled"
+            res.message = "no pattern and saturated blobs: over-exposed dots bled together (dim the lights)"
+        elif good or plausible_rejects:
+            res.status = "too_few_dots"
+            res.message = f"{len(good)} dot-like blobs, no complete five-dot pattern"
+        else:
+            res.status = "no_target"
+            res.message = "no dot-like blob"
+        return res
+    chosen, status, message = _choose_pattern(patterns, expected, params)
+    if chosen is None:
+        res.status, res.message = status, message
+        return res
+    res.chosen = chosen
+    pat = patterns[chosen]
+
+    rv, tv, er = fits[chosen]
+    res.status = "ok"
+    res.dots_px = pat.dots_px
+    res.rvecs, res.tvecs, res.reproj_err_px = rv, tv, er
+    res.position = tv[0].copy()
+    res.angles = np.array([_angles(r) for r in rv])
+    res.angles_ambiguous = bool(er[1] < params.ambiguity_ratio * max(er[0], 1e-9))
+    res.message = f"pattern {chosen + 1}/{len(patterns)}"
+    return res
+
+
+def _disjoint_patterns(blobs, good: list[int], lens: str, params: PipelineParams) -> tuple[list, list]:
+    """Every 5-subset of the accepted blobs that reads as the pattern, scored by its
+    planar-pose fit; then the best-fitting disjoint ones (a dot belongs to one target).
+
+    Returns:
+        ``(patterns, fits)``, best fit first; ``fits[k]`` is ``_solve``'s answer for pattern ``k``.
+    """
     pts = np.array([blobs[i].centroid for i in good]).reshape(-1, 2)
     areas = np.array([blobs[i].area for i in good], dtype=float)
     found: list[tuple[float, Pattern, tuple]] = []
@@ -538,82 +578,59 @@ def estimate_pose(image: np.ndarray, lens: str = C.DEFAULT_LENS,
         used.update(pat.blob_indices)
         patterns.append(pat)
         fits.append(fit)
-    res.patterns = patterns
+    return patterns, fits
 
-    if not patterns:
-        if res.saturated:
-            res.status = "bled"
-            res.message = "no pattern and saturated blobs: over-exposed dots bled together (dim the lights)"
-        elif good or plausible_rejects:
-            res.status = "too_few_dots"
-            res.message = f"{len(good)} dot-like blobs, no complete five-dot pattern"
-        else:
-            res.status = "no_target"
-            res.message = "no dot-like blob"
-        return res
 
-    # Match patterns to expectations. The keyed pattern gives each target's u
-    # direction in the image, a second cue beside its position: a pattern is
-    # matched to the nearest expected target whose u it follows (within
-    # max_roll_deg); failing that it is "turned" (u reversed: a receptacle
-    # pointing the other way) or belongs to no expected target.
-    candidates = list(range(len(patterns)))
-    if expected:
-        cos_max = np.cos(np.radians(params.max_roll_deg))
-        for p in patterns:
-            d = np.array([np.linalg.norm(p.centre_px - np.asarray(e.centre_px)) for e in expected])
-            cos = np.array([1.0 if e.u_dir_px is None else float(np.dot(p.u_dir_px, _unit(e.u_dir_px)))
-                            for e in expected])
-            follows = cos >= cos_max
-            if follows.any():
-                p.expected_index = int(np.flatnonzero(follows)[np.argmin(d[follows])])
-            else:
-                nearest = int(np.argmin(d))
-                p.turned = bool(cos[nearest] < 0.0)
-        candidates = [i for i, p in enumerate(patterns) if p.expected_index >= 0]
-        if not candidates:
-            if any(p.turned for p in patterns):
-                res.status = "turned"
-                res.message = ("only patterns turned 180 deg from the expected target "
-                               "(a receptacle pointing the other way)")
-            else:
-                res.status = "no_target"
-                res.message = f"{len(patterns)} patterns, none oriented as an expected target"
-            return res
-        # Several patterns on one expected target: the one nearest its expected
-        # image position, if clearly nearer than the next (else ambiguous).
-        best: dict[int, tuple[int, bool]] = {}
-        for g in sorted({patterns[i].expected_index for i in candidates}):
-            members = [i for i in candidates if patterns[i].expected_index == g]
-            d = sorted((float(np.linalg.norm(patterns[i].centre_px - np.asarray(expected[g].centre_px))), i)
-                       for i in members)
-            clear = len(d) == 1 or d[1][0] >= params.match_margin * max(d[0][0], 1.0)
-            best[g] = (d[0][1], clear)
-        # Paper §7: of the targets found, the one closest to the end-effector midpoint.
-        g = min(best, key=lambda j: expected[j].midpoint_distance)
-        chosen, clear = best[g]
-        if not clear:
-            res.status = "ambiguous"
-            res.message = f"several patterns about equally near expected target {expected[g].name or g}"
-            return res
-    else:
+def _choose_pattern(patterns: list, expected: Sequence[ExpectedTarget] | None,
+                    params: PipelineParams) -> tuple[int | None, str, str]:
+    """The pattern the controller wants, by the database expectations and the paper's rule.
+
+    The keyed pattern gives each target's u direction in the image, a second cue
+    beside its position: a pattern is matched to the nearest expected target whose
+    u it follows (within ``max_roll_deg``); failing that it is "turned" (u
+    reversed: a receptacle pointing the other way) or belongs to no expected
+    target. Sets each pattern's ``expected_index`` and ``turned``.
+
+    Returns:
+        ``(chosen, status, message)``: the chosen pattern's index, or None with
+        the failure status and its message.
+    """
+    if not expected:
         if len(patterns) > 1:
-            res.status = "ambiguous"
-            res.message = f"{len(patterns)} patterns and no database expectation to choose by"
-            return res
-        chosen = 0
-    res.chosen = chosen
-    pat = patterns[chosen]
-
-    rv, tv, er = fits[chosen]
-    res.status = "ok"
-    res.dots_px = pat.dots_px
-    res.rvecs, res.tvecs, res.reproj_err_px = rv, tv, er
-    res.position = tv[0].copy()
-    res.angles = np.array([_angles(r) for r in rv])
-    res.angles_ambiguous = bool(er[1] < params.ambiguity_ratio * max(er[0], 1e-9))
-    res.message = f"pattern {chosen + 1}/{len(patterns)}"
-    return res
+            return None, "ambiguous", f"{len(patterns)} patterns and no database expectation to choose by"
+        return 0, "ok", ""
+    cos_max = np.cos(np.radians(params.max_roll_deg))
+    for p in patterns:
+        d = np.array([np.linalg.norm(p.centre_px - np.asarray(e.centre_px)) for e in expected])
+        cos = np.array([1.0 if e.u_dir_px is None else float(np.dot(p.u_dir_px, _unit(e.u_dir_px)))
+                        for e in expected])
+        follows = cos >= cos_max
+        if follows.any():
+            p.expected_index = int(np.flatnonzero(follows)[np.argmin(d[follows])])
+        else:
+            nearest = int(np.argmin(d))
+            p.turned = bool(cos[nearest] < 0.0)
+    candidates = [i for i, p in enumerate(patterns) if p.expected_index >= 0]
+    if not candidates:
+        if any(p.turned for p in patterns):
+            return None, "turned", ("only patterns turned 180 deg from the expected target "
+                                    "(a receptacle pointing the other way)")
+        return None, "no_target", f"{len(patterns)} patterns, none oriented as an expected target"
+    # Several patterns on one expected target: the one nearest its expected
+    # image position, if clearly nearer than the next (else ambiguous).
+    best: dict[int, tuple[int, bool]] = {}
+    for g in sorted({patterns[i].expected_index for i in candidates}):
+        members = [i for i in candidates if patterns[i].expected_index == g]
+        d = sorted((float(np.linalg.norm(patterns[i].centre_px - np.asarray(expected[g].centre_px))), i)
+                   for i in members)
+        clear = len(d) == 1 or d[1][0] >= params.match_margin * max(d[0][0], 1.0)
+        best[g] = (d[0][1], clear)
+    # Paper §7: of the targets found, the one closest to the end-effector midpoint.
+    g = min(best, key=lambda j: expected[j].midpoint_distance)
+    chosen, clear = best[g]
+    if not clear:
+        return None, "ambiguous", f"several patterns about equally near expected target {expected[g].name or g}"
+    return chosen, "ok", ""
 
 
 def _solve(dots_px: np.ndarray, lens: str):
@@ -664,9 +681,7 @@ def expected_from_world(dots_world: np.ndarray, cam_pos: np.ndarray, cam_rot: np
     Returns:
         The :class:`ExpectedTarget`.
     """
-    p = (np.asarray(dots_world, dtype=float) - cam_pos) @ cam_rot
-    k = camera_matrix(lens)
-    px = np.stack([k[0, 0] * p[:, 0] / p[:, 2] + k[0, 2], k[1, 1] * p[:, 1] / p[:, 2] + k[1, 2]], axis=1)
+    px, _ = project_world(np.asarray(dots_world, dtype=float), cam_pos, cam_rot, N.intrinsics(lens))
     return ExpectedTarget.from_dots(px, midpoint_distance, name)
 
 

@@ -1,26 +1,26 @@
 """Offscreen rendering of the end-effector cameras (single-environment MuJoCo path).
 
-Headless machines render through EGL (Mesa llvmpipe on a CPU-only machine): the
-module sets ``MUJOCO_GL=egl`` unless the user chose a backend already.
+Headless machines render through EGL (Mesa llvmpipe on a CPU-only machine):
+importing :mod:`asal_batch` sets ``MUJOCO_GL=egl`` there unless the user chose a
+backend already. OpenCV is imported only in the functions that draw or merge
+images.
 """
 
 from __future__ import annotations
 
-import os
+import mujoco
+import numpy as np
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import numpy as np  # noqa: E402
-
-from asal_batch import constants as C  # noqa: E402
+from asal_batch import constants as C
+from asal_batch import sensing as N
+from asal_batch.vision.projection import project_world
+from asal_batch.vision.scene import build_install_scene
 
 CAMERAS = ("cam_l", "cam_r")
 
 
 def picture_option():
     """``mujoco.MjvOption`` of a camera picture: sites and collision proxies (geom group 3) hidden."""
-    import mujoco
-
     opt = mujoco.MjvOption()
     opt.geomgroup[3] = 0
     opt.sitegroup[:] = 0
@@ -32,19 +32,16 @@ def picture_option():
 #: block of rendered pixels. A CCD pixel integrates the light over its area;
 #: the renderer's 4x multisampling resolves a dot's edge pixel to quarters of
 #: coverage only, and those steps move a dot's centroid with its sub-pixel
-#: position, a render error no camera has. Measured on the perfect-target
-#: cells of the 12 mm lens (60 poses, seed 2): 2 cut the pipeline's error
-#: spread by 25-55 % per axis at 5.75 and 7.5 in; on the full grid the render
-#: took 350 ms per image against 88 ms at 1 (two workers on two cores against
-#: one process). choice: 1. With the fitted take and the centroid window
-#: (below, and ``PipelineParams.centroid_window_px``) the full grid with 120
-#: held-out poses rendered in 3701 s at 2 (seed 0, two workers, CI running
-#: beside it) against 2011 s at 1 (seed 1), and its calibration met fewer of
-#: the held-out spread checks (39/41/39 of 45 against 45/43/45, both at
-#: spread weight 30).
+#: position, a render error no camera has. choice: 1. On perfect targets of
+#: the 12 mm lens, a block of 2 cuts the pipeline's error spread by a quarter
+#: to a half per axis at 5.75 and 7.5 in when the fitted take and the centroid
+#: window (below, and ``PipelineParams.centroid_window_px``) are off; with
+#: them on, it nearly doubles the render time of the full validation grid and
+#: its calibration meets fewer of the held-out spread checks (39/41/39 of 45
+#: against 45/43/45 at 1, both at spread weight 30).
 SUPERSAMPLE = 1
 #: Bracketed renders take a third, *fitted* take (:func:`bracketed_radiance`):
-#: the two-take bracket quantised an over-white dot to 16/255 = 6 % terraces
+#: the two-take bracket quantises an over-white dot to 16/255 = 6 % terraces
 #: whose edges jump with the pose. choice: True (the shipped calibration,
 #: ``studies/validation_images.csv.gz``, is rendered with it).
 FITTED_TAKE = True
@@ -68,8 +65,6 @@ def offscreen_renderer(model, width: int = C.IMAGE_WIDTH_PX, height: int = C.IMA
     Raises:
         ValueError: For a supersample below 1.
     """
-    import mujoco
-
     ss = SUPERSAMPLE if supersample is None else int(supersample)
     if ss < 1:
         raise ValueError(f"supersample must be >= 1, got {supersample!r}")
@@ -97,8 +92,8 @@ class housing_lights:
     """Context manager: only one camera housing's lights on while its camera renders.
 
     MuJoCo's renderer shades with at most 8 lights (the headlight included); the
-    scene has five per housing, so rendering with all ten on silently dropped three
-    of the right housing's and its target came out half as bright. The other
+    scene has five per housing, so with all ten on the renderer would drop three
+    of the right housing's and its target would come out half as bright. The other
     housing's lamps, 1.86 m away (the cameras sit at +/-0.93 m on the end
     effector) and aimed past the target, add nothing to a
     camera's own picture, so each camera is rendered with its own housing lit.
@@ -131,8 +126,6 @@ def render_cameras(model, data, width: int = C.IMAGE_WIDTH_PX, height: int = C.I
 
     Each camera is rendered with its own housing's lights only (:class:`housing_lights`).
     """
-    import mujoco
-
     out = {}
     with mujoco.Renderer(model, height, width) as renderer:
         opt = picture_option()
@@ -145,25 +138,32 @@ def render_cameras(model, data, width: int = C.IMAGE_WIDTH_PX, height: int = C.I
 
 def camera_pose(model, data, camera: str) -> tuple[np.ndarray, np.ndarray]:
     """Camera position and OpenCV-convention axes (columns: right, down, forward)."""
-    import mujoco
-
-    from asal_batch.sensing.camera import rotation_from_mujoco
-
     cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
-    return data.cam_xpos[cid].copy(), np.asarray(rotation_from_mujoco(data.cam_xmat[cid]), dtype=float)
+    return data.cam_xpos[cid].copy(), np.asarray(N.rotation_from_mujoco(data.cam_xmat[cid]), dtype=float)
 
 
 def project(points: np.ndarray, cam_pos: np.ndarray, cam_rot: np.ndarray, fovy_deg: float,
             width: int = C.IMAGE_WIDTH_PX, height: int = C.IMAGE_HEIGHT_PX) -> np.ndarray:
     """Pinhole projection of world points into a MuJoCo camera image [px].
 
-    MuJoCo's ``fovy`` is vertical and its principal point is ((W-1)/2, (H-1)/2).
+    MuJoCo's ``fovy`` is vertical and its principal point is ((W-1)/2, (H-1)/2);
+    the projection is the camera model's (:func:`asal_batch.vision.projection.project_world`).
+
+    Args:
+        points: World points (..., 3) [m].
+        cam_pos: Camera position (3,) [m].
+        cam_rot: Camera axes (3, 3), columns in the OpenCV convention (:func:`camera_pose`).
+        fovy_deg: Vertical field of view [deg].
+        width: Image width [px].
+        height: Image height [px].
+
+    Returns:
+        Pixel coordinates (..., 2), ``(column, row)``.
     """
-    p = (np.asarray(points) - cam_pos) @ cam_rot
     f = (height / 2.0) / np.tan(np.radians(fovy_deg) / 2.0)
-    u = f * p[..., 0] / p[..., 2] + (width - 1) / 2.0
-    v = f * p[..., 1] / p[..., 2] + (height - 1) / 2.0
-    return np.stack([u, v], axis=-1)
+    intr = N.CameraIntrinsics(f_px=f, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0, width=float(width),
+                              height=float(height))
+    return project_world(points, cam_pos, cam_rot, intr)[0]
 
 
 def bright_blobs(image: np.ndarray, threshold: int = 128, min_area: int = 4) -> np.ndarray:
@@ -201,10 +201,6 @@ def render_vap_view(plan, install_number: int, out_path: str | None = None, lens
         camera's own target (``expected``, (5, 2) px per camera, None for a camera
         with no receptacle at its end) and the output path.
     """
-    import mujoco
-
-    from asal_batch.vision.scene import build_install_scene
-
     scene = build_install_scene(plan, install_number, gravity_scale=gravity_scale, lens=lens,
                                 light_intensity=light_intensity)
     model, data = scene.compile()
@@ -218,9 +214,7 @@ def render_vap_view(plan, install_number: int, out_path: str | None = None, lens
             expected[cam] = None
             continue
         # Where the compiled scene put the dots (deflected node, sagged movable arc).
-        gid = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM,
-                                 f"node_{truss.node_names[node]}_rec{ins.strut}_dot{j}")
-               for j in range(len(C.TARGET_DOTS_IN))]
+        gid, _ = target_geoms(model, truss.node_names[node], ins.strut)
         dots_local = data.geom_xpos[gid].copy()
         pos, rot = camera_pose(model, data, cam)
         expected[cam] = project(dots_local, pos, rot, C.fovy_deg(lens))
@@ -327,9 +321,9 @@ def bracketed_radiance(shoot, model, headroom: float = 16.0, supersample: int = 
     3. Then, if that take did not clip, a *fitted* take dimmed by
        ``p * FITTED_TAKE_MARGIN``: its 8-bit levels are ``p / 255`` apart.
 
-    Without the fitted take (``fitted`` False, the two-take bracket of the
-    calibrations before the fitted take) the pixels at 255 of the first
-    take take the ``headroom`` take's value and the rest the first take's.
+    Without the fitted take (``fitted`` False, the two-take bracket) the
+    pixels at 255 of the first take take the ``headroom`` take's value and
+    the rest the first take's.
 
     Why the fitted take: the ``headroom`` take alone quantises a saturated
     dot's radiance to ``headroom / 255`` (6 % of white at 16), which turns the
@@ -415,8 +409,6 @@ def target_geoms(model, node_name: str, strut: int) -> tuple[list[int], int]:
     Returns:
         ``(dot_ids, mask_id)``; ids are -1 where the scene has no such geom.
     """
-    import mujoco
-
     prefix = f"node_{node_name}_rec{strut}"
     dots = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"{prefix}_dot{j}")
             for j in range(len(C.TARGET_DOTS_IN))]

@@ -62,32 +62,33 @@ def run_replay(args: argparse.Namespace) -> int:
 
     # MJX prints "Failed to import warp" on stdout; stdout is for the result.
     with contextlib.redirect_stdout(sys.stderr):
-        from asal_batch import runner as R
-        from asal_batch.vision import sensor as V
+        from asal_batch.runner import Runner
+        from asal_batch.vision.episodes import write_replay
+        from asal_batch.vision.sensor import VisionSensor, vision_approach
 
-    runner = R.Runner(plan)
+    runner = Runner(plan)
     rows, eps = np.array([install - 1], np.int32), np.array([args.episode], np.int32)
     print(f"{study.name}: replaying point {args.point} episode {args.episode} (install {install}) with the "
           f"{args.sensor} sensor -> {out}", file=sys.stderr)
     records: dict = {}
     if args.sensor == "vision":
-        df = runner.run_batch(cfg, rows, eps, study.seed, args.point, "mujoco", sensor="vision",
-                              vision_options={"shadows": args.shadows, "records": records})
+        df = runner.run_batch(cfg, rows, eps, study.seed, args.point, "mujoco",
+                              sensor=VisionSensor(shadows=args.shadows, records=records))
     else:
         df = runner.run_batch(cfg, rows, eps, study.seed, args.point, study.backend)
         # The images along the same approach, the statistical model deciding as it did.
-        params = R._compiled()["sample"](runner.table, cfg.knobs(), study.seed, args.point, rows, eps)
+        params = runner.sample(cfg, rows, eps, study.seed, args.point)
         p1 = jax.tree.map(lambda x: x[0], params)
         recs = records.setdefault(args.episode, [])
         for k in range(int(df["attempts"].iloc[0])):
             pk = p1 if k == 0 else p1._replace(key=jax.random.fold_in(p1.key, 1000 + k))
             n0 = len(recs)
-            V.vision_approach(runner, cfg, pk, (study.seed, args.point, args.episode, k), shadows=args.shadows,
-                              records=recs, decide_with="noise")
+            vision_approach(runner, cfg, pk, (study.seed, args.point, args.episode, k), shadows=args.shadows,
+                            records=recs, decide_with="noise")
             for r in recs[n0:]:
                 r.attempt = k
     df["sensor"] = args.sensor
-    paths = V.write_replay(records.get(args.episode, []), out)
+    paths = write_replay(records.get(args.episode, []), out)
     row_path = os.path.join(out, "episode.csv")
     df.to_csv(row_path, index=False)
     r = df.iloc[0]

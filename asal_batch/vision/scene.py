@@ -21,18 +21,20 @@ What it holds:
 * explicit ``<pair>`` contacts only: finger jaws and chamfers against their own
   receptacle's groove, and (optionally) the end-effector's collision proxies
   against the pre-installed struts. Nothing else collides, which is what keeps
-  MJX fast (DEVELOPERS.md: 8 pairs ran 10x faster than all 41 candidates).
+  MJX fast (8 explicit pairs step about ten times faster than all 41 candidate pairs).
 """
 
 from __future__ import annotations
 
 import copy
 import dataclasses
+import importlib.resources
 import math
 import os
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+import mujoco
 import numpy as np
 
 from asal_batch import constants as C
@@ -57,16 +59,52 @@ TIMESTEP = 0.002
 SOLVER_ITERATIONS = 8
 
 
-def mjcf_dir() -> Path:
-    """Folder of the hand-written MJCF parts (``mjcf/`` at the repository top level).
+#: Solver line-search iterations. choice: as many as the solver iterations.
+LINE_SEARCH_ITERATIONS = 8
+#: Shadow map size of the lights [texels] (used only when shadows are rendered). choice.
+SHADOW_MAP_SIZE = 2048
+#: Thickness of a retro-reflective dot proud of the mask face [in]. choice: thin
+#: against the dot's diameter, so the dot reads as a disc on the mask.
+DOT_RELIEF_IN = 0.003
+#: Specular colour of a housing lamp as a fraction of its diffuse colour. choice.
+LIGHT_SPECULAR_FRACTION = 0.1
+#: Position gain of the finger actuators [N/m]. choice.
+FINGER_KP = 2000.0
+#: Friction of the finger jaws and chamfers on the groove, MuJoCo's five
+#: coefficients (tangential, tangential, torsional, rolling, rolling). choice.
+FINGER_FRICTION = (0.3, 0.3, 0.005, 0.0001, 0.0001)
+#: Radius of the groove sites (group 3, hidden in pictures) [m]. choice.
+GROOVE_SITE_SIZE = 0.004
+#: Principal inertia of the movable receptacle's pivot body about its centre of
+#: mass [kg m^2]. choice: small; the hinges' damping is set from the node mass's
+#: inertia about the pivot.
+PIVOT_BODY_INERTIA = 0.002
 
-    ``ASAL_BATCH_MJCF`` overrides it (for an installed, non-editable package).
+
+def mjcf_dir() -> Path:
+    """Folder of the hand-written MJCF parts.
+
+    ``mjcf/`` at the repository top level ships inside the package as
+    ``asal_batch/mjcf`` (``pyproject.toml``); an editable install finds it at
+    the repository top level. ``ASAL_BATCH_MJCF`` overrides both.
+
+    Returns:
+        The folder holding ``end_effector.xml`` and the other parts.
+
+    Raises:
+        FileNotFoundError: Where neither place (nor the override) holds the parts.
     """
     env = os.environ.get("ASAL_BATCH_MJCF")
-    path = Path(env) if env else Path(__file__).resolve().parents[2] / "mjcf"
-    if not (path / "end_effector.xml").is_file():
-        raise FileNotFoundError(f"MJCF parts not found in {path}; set ASAL_BATCH_MJCF to the repository's mjcf/ folder")
-    return path
+    if env:
+        candidates = [Path(env)]
+    else:
+        candidates = [Path(str(importlib.resources.files("asal_batch") / "mjcf")),
+                      Path(__file__).resolve().parents[2] / "mjcf"]
+    for path in candidates:
+        if (path / "end_effector.xml").is_file():
+            return path
+    raise FileNotFoundError(f"MJCF parts not found in {' or '.join(map(str, candidates))}; "
+                            "set ASAL_BATCH_MJCF to the repository's mjcf/ folder")
 
 
 def _load(name: str) -> ET.Element:
@@ -77,10 +115,8 @@ def _fmt(v) -> str:
     return " ".join(f"{float(x):.9g}" for x in np.atleast_1d(v))
 
 
-def _quat(rot: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of a rotation matrix."""
-    import mujoco
-
+def mat_to_quat(rot: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) of a rotation matrix (MuJoCo's convention)."""
     q = np.zeros(4)
     mujoco.mju_mat2Quat(q, np.ascontiguousarray(rot, dtype=float).reshape(-1))
     return q
@@ -147,8 +183,6 @@ class InstallScene:
 
     def compile(self):
         """Compile the scene: returns ``(mujoco.MjModel, mujoco.MjData)`` at its keyframe."""
-        import mujoco
-
         model = mujoco.MjModel.from_xml_string(self.xml)
         data = mujoco.MjData(model)
         mujoco.mj_resetDataKeyframe(model, data, 0)
@@ -175,7 +209,7 @@ def _receptacle_geoms(truss, strut: int, node: int, prefix: str, to_local_rot: n
     # Retro-reflective dots on the mask face (receptacle-local: x normal, y = u, z = -v).
     face_x = -C.TARGET_FACE_SETBACK_IN * C.INCH
     r_dot = C.TARGET_DOT_DIAMETER_IN * C.INCH / 2
-    relief = 0.003 * C.INCH  # dot thickness proud of the mask (choice)
+    relief = DOT_RELIEF_IN * C.INCH
     for k, (u, v) in enumerate(C.TARGET_DOTS_IN):
         y = C.TARGET_CENTRE_OFFSET + u * C.INCH
         z = -v * C.INCH
@@ -193,7 +227,7 @@ def _receptacle_geoms(truss, strut: int, node: int, prefix: str, to_local_rot: n
         else:
             pos = np.array([float(x) for x in g.get("pos", "0 0 0").split()])
             g.set("pos", _fmt(rot_in_body @ pos + origin_in_body))
-            g.set("quat", _fmt(_quat(rot_in_body)))
+            g.set("quat", _fmt(mat_to_quat(rot_in_body)))
         out.append(g)
     return out
 
@@ -221,6 +255,25 @@ def _strut_geom(name: str, p0: np.ndarray, p1: np.ndarray, origin: np.ndarray, r
     g.set("name", name)
     g.set("fromto", _fmt(np.concatenate([rot.T @ (a - origin), rot.T @ (b - origin)])))
     return g
+
+
+@dataclasses.dataclass(frozen=True)
+class _InstallFrame:
+    """The install frame of a scene: base-frame points to it, deflected node centres."""
+
+    truss: object
+    origin: np.ndarray
+    rot: np.ndarray
+    deflection: object
+    gravity_scale: float
+
+    def local(self, p) -> np.ndarray:
+        """Base-frame point to the install frame."""
+        return self.rot.T @ (np.asarray(p) - self.origin)
+
+    def node_now(self, n: int) -> np.ndarray:
+        """Deflected node centre, base frame."""
+        return self.truss.node_pos[n] + self.gravity_scale * self.deflection.nodes_gravity[n, :3]
 
 
 def build_install_scene(plan: AssemblyPlan, number: int, *, gravity_scale: float = 1.0,
@@ -257,31 +310,54 @@ def build_install_scene(plan: AssemblyPlan, number: int, *, gravity_scale: float
     if not (math.isfinite(light_intensity) and light_intensity >= 0):
         raise ValueError(f"light_intensity must be >= 0, got {light_intensity!r}")
     fovy = C.fovy_deg(lens)
-    origin, rot, left, right = truss.insertion_frame(ins.strut)
-    defl = ins.deflection
+    origin, rot, left, _ = truss.insertion_frame(ins.strut)
     gs = float(gravity_scale)
+    frame = _InstallFrame(truss=truss, origin=origin, rot=rot, deflection=ins.deflection, gravity_scale=gs)
 
-    def local(p):
-        return rot.T @ (np.asarray(p) - origin)
+    root = _scene_root(number, ins.name, rot, gs)
+    ee_root = _load("end_effector.xml")
+    _merge_part_defaults(root, ee_root)
+    world = ET.SubElement(root, "worldbody")
+    movable, sides = _add_receptacle_nodes(world, plan, ins, frame, left)
+    obstacles = _add_obstacles(world, truss, ins, movable, frame)
+    if wrist_pose is None:
+        pose = truss.local_pose(ins.strut, truss.vap_pose(ins.strut))
+    else:
+        pose = np.asarray(wrist_pose, dtype=float)
+    _add_end_effector(world, ee_root, truss, ins, pose, fovy, light_intensity, finger_joints, left, rot)
+    _add_contacts(root, truss, ins.strut, sides, obstacles if obstacle_pairs else [])
+    _add_sensors_actuators_keyframe(root, finger_joints, movable, pose)
+    ET.indent(root)
+    xml = ET.tostring(root, encoding="unicode")
+    if movable is not None:
+        xml = _settle_springref(xml, movable)
+    return InstallScene(xml=xml, install=ins, frame_origin=np.asarray(origin), frame_rot=np.asarray(rot),
+                        gravity_scale=gs, lens=lens, movable=movable, receptacle_sides=sides,
+                        obstacles=obstacles, wrist_pose=pose)
 
-    def node_now(n):  # deflected node centre, base frame
-        return truss.node_pos[n] + gs * defl.nodes_gravity[n, :3]
 
-    root = ET.Element("mujoco", {"model": f"asal_install_{number}_{ins.name}"})
+def _scene_root(number: int, name: str, rot: np.ndarray, gs: float) -> ET.Element:
+    """The ``<mujoco>`` element with compiler, physics options (gravity in the install
+    frame) and the visual settings of the camera pictures."""
+    root = ET.Element("mujoco", {"model": f"asal_install_{number}_{name}"})
     ET.SubElement(root, "compiler", {"angle": "degree", "autolimits": "true"})
     g_local = rot.T @ np.array([0.0, 0.0, -C.G0 * gs])
     ET.SubElement(root, "option", {
         "timestep": f"{TIMESTEP}", "gravity": _fmt(g_local), "integrator": "implicitfast",
-        "iterations": str(SOLVER_ITERATIONS), "ls_iterations": "8", "cone": "pyramidal"})
+        "iterations": str(SOLVER_ITERATIONS), "ls_iterations": str(LINE_SEARCH_ITERATIONS), "cone": "pyramidal"})
     visual = ET.SubElement(root, "visual")
     ET.SubElement(visual, "headlight", {"ambient": _fmt([C.ROOM_LIGHT_AMBIENT] * 3),
                                         "diffuse": _fmt([C.ROOM_LIGHT_DIFFUSE] * 3), "specular": "0 0 0"})
-    ET.SubElement(visual, "quality", {"shadowsize": "2048"})
+    ET.SubElement(visual, "quality", {"shadowsize": str(SHADOW_MAP_SIZE)})
     ET.SubElement(visual, "global", {"offwidth": str(C.IMAGE_WIDTH_PX), "offheight": str(C.IMAGE_HEIGHT_PX)})
+    return root
+
+
+def _merge_part_defaults(root: ET.Element, ee_root: ET.Element) -> None:
+    """Copy the parts' default classes and materials (each material once) into the scene."""
     default = ET.SubElement(root, "default")
     asset = ET.SubElement(root, "asset")
     seen_mat = set()
-    ee_root = _load("end_effector.xml")
     for part in (ee_root, _load("receptacle.xml"), _load("node.xml"), _load("strut.xml")):
         for d in part.findall("default/default"):
             default.append(copy.deepcopy(d))
@@ -289,74 +365,99 @@ def build_install_scene(plan: AssemblyPlan, number: int, *, gravity_scale: float
             if m.get("name") not in seen_mat:
                 seen_mat.add(m.get("name"))
                 asset.append(copy.deepcopy(m))
-    world = ET.SubElement(root, "worldbody")
 
-    # ----- nodes ----------------------------------------------------------------
+
+def _groove_site(body: ET.Element, side: str, pos: np.ndarray) -> None:
+    ET.SubElement(body, "site", {"name": f"groove_{side}", "pos": _fmt(pos), "size": f"{GROOVE_SITE_SIZE}",
+                                 "group": "3"})
+
+
+def _add_receptacle_nodes(world: ET.Element, plan: AssemblyPlan, ins: Install, frame: _InstallFrame,
+                          left: int) -> tuple[MovableInfo | None, dict[str, int]]:
+    """The install's receptacle nodes at their deflected positions, a compliant one as
+    the movable receptacle.
+
+    Returns:
+        ``(movable, sides)``: the movable-receptacle model (or None) and which end
+        (``"l"``/``"r"``) captures which node.
+    """
+    truss = plan.truss
     movable = None
-    sides = {}
     rec_nodes = list(ins.receptacle_nodes)
-    for n in rec_nodes:
-        sides["l" if n == left else "r"] = n
+    sides = {("l" if n == left else "r"): n for n in rec_nodes}
     eye = np.eye(3)
     for k, n in enumerate(rec_nodes):
         name = f"node_{truss.node_names[n]}"
-        if ins.movable_node == n and gs > 0:
-            movable = _movable_model(plan, ins, k, gs, local, node_now)
-            pivot_body = ET.SubElement(world, "body", {"name": "movable_pivot", "pos": _fmt(movable.pivot)})
-            ET.SubElement(pivot_body, "inertial", {"pos": _fmt(local(truss.node_pos[n]) - movable.pivot),
-                                                  "mass": f"{_node_mass(truss, n):.6g}",
-                                                  "diaginertia": "0.002 0.002 0.002"})
-            mass = _node_mass(truss, n)
-            inertia = mass * float(np.sum((local(truss.node_pos[n]) - movable.pivot) ** 2))
-            for j in range(3):
-                # Two hinges sweep the arc about the attached end (paper §5.2, fig. 19); a stiff
-                # slide along the arm carries the frame model's small radial compliance.
-                hinge = j < 2
-                damping = 2 * PIVOT_DAMPING_RATIO * math.sqrt(movable.stiffness[j] * (inertia if hinge else mass))
-                ref = math.degrees(movable.springref[j]) if hinge else movable.springref[j]
-                ET.SubElement(pivot_body, "joint", {
-                    "name": f"movable_{'hinge' if hinge else 'slide'}{j if hinge else ''}",
-                    "type": "hinge" if hinge else "slide", "axis": _fmt(movable.axes[j]),
-                    "stiffness": f"{movable.stiffness[j]:.9g}", "springref": f"{ref:.9g}",
-                    "damping": f"{damping:.6g}"})
-            # The body frame sits at the pivot; geoms at the node's nominal (undeflected)
-            # position, so q = 0 is the undeflected truss and q_static its sag.
-            for g in _node_body(truss, n, name, local(truss.node_pos[n]), movable.pivot, eye, rot):
-                pivot_body.append(g)
-            pivot_body.append(_strut_geom("movable_arm", truss.node_pos[movable.pivot_node],
-                                          truss.node_pos[n], origin, rot))
-            pivot_body[-1].set("fromto", _fmt(np.array([float(x) for x in pivot_body[-1].get("fromto").split()])
-                                              - np.tile(movable.pivot, 2)))
-            ET.SubElement(pivot_body, "site", {"name": f"groove_{'l' if n == left else 'r'}",
-                                                "pos": _fmt(local(truss.receptacle(ins.strut, n).groove_centre) - movable.pivot),
-                                                "size": "0.004", "group": "3"})
+        side = "l" if n == left else "r"
+        if ins.movable_node == n and frame.gravity_scale > 0:
+            movable = _movable_model(plan, ins, k, frame.gravity_scale, frame.local, frame.node_now)
+            _add_movable_body(world, truss, ins, n, name, side, movable, frame)
         else:
-            centre = local(node_now(n))
+            centre = frame.local(frame.node_now(n))
             body = ET.SubElement(world, "body", {"name": name, "pos": _fmt(centre)})
-            for g in _node_body(truss, n, name, centre, centre, eye, rot):
+            for g in _node_body(truss, n, name, centre, centre, eye, frame.rot):
                 body.append(g)
             rec = truss.receptacle(ins.strut, n)
-            ET.SubElement(body, "site", {"name": f"groove_{'l' if n == left else 'r'}",
-                                         "pos": _fmt(local(rec.groove_centre + gs * defl.gravity[k]) - centre),
-                                         "size": "0.004", "group": "3"})
+            _groove_site(body, side, frame.local(rec.groove_centre + frame.gravity_scale * ins.deflection.gravity[k])
+                         - centre)
+    return movable, sides
 
-    # ----- pre-installed struts (obstacles) -----------------------------------------
+
+def _add_movable_body(world: ET.Element, truss, ins: Install, n: int, name: str, side: str,
+                      movable: MovableInfo, frame: _InstallFrame) -> None:
+    """The movable receptacle: a body on two hinges and a stiff slide at the pivot."""
+    local = frame.local
+    pivot_body = ET.SubElement(world, "body", {"name": "movable_pivot", "pos": _fmt(movable.pivot)})
+    mass = _node_mass(truss, n)
+    ET.SubElement(pivot_body, "inertial", {"pos": _fmt(local(truss.node_pos[n]) - movable.pivot),
+                                          "mass": f"{mass:.6g}",
+                                          "diaginertia": _fmt([PIVOT_BODY_INERTIA] * 3)})
+    inertia = mass * float(np.sum((local(truss.node_pos[n]) - movable.pivot) ** 2))
+    for j in range(3):
+        # Two hinges sweep the arc about the attached end (paper §5.2, fig. 19); a stiff
+        # slide along the arm carries the frame model's small radial compliance.
+        hinge = j < 2
+        damping = 2 * PIVOT_DAMPING_RATIO * math.sqrt(movable.stiffness[j] * (inertia if hinge else mass))
+        ref = math.degrees(movable.springref[j]) if hinge else movable.springref[j]
+        ET.SubElement(pivot_body, "joint", {
+            "name": f"movable_{'hinge' if hinge else 'slide'}{j if hinge else ''}",
+            "type": "hinge" if hinge else "slide", "axis": _fmt(movable.axes[j]),
+            "stiffness": f"{movable.stiffness[j]:.9g}", "springref": f"{ref:.9g}",
+            "damping": f"{damping:.6g}"})
+    # The body frame sits at the pivot; geoms at the node's nominal (undeflected)
+    # position, so q = 0 is the undeflected truss and q_static its sag.
+    for g in _node_body(truss, n, name, local(truss.node_pos[n]), movable.pivot, np.eye(3), frame.rot):
+        pivot_body.append(g)
+    arm = _strut_geom("movable_arm", truss.node_pos[movable.pivot_node], truss.node_pos[n], frame.origin, frame.rot)
+    arm.set("fromto", _fmt(np.array([float(x) for x in arm.get("fromto").split()]) - np.tile(movable.pivot, 2)))
+    pivot_body.append(arm)
+    _groove_site(pivot_body, side, local(truss.receptacle(ins.strut, n).groove_centre) - movable.pivot)
+
+
+def _add_obstacles(world: ET.Element, truss, ins: Install, movable: MovableInfo | None,
+                   frame: _InstallFrame) -> list[str]:
+    """The pre-installed struts at the install's nodes, as capsules; returns their geom names."""
     obstacles = []
+    arm = None
+    if movable is not None:
+        arm = truss.strut_id(f"{truss.node_names[movable.node]}-{truss.node_names[movable.pivot_node]}")
     for s in ins.preinstalled:
         st = truss.struts[s]
-        if movable is not None and s == truss.strut_id(f"{truss.node_names[movable.node]}-{truss.node_names[movable.pivot_node]}"):
+        if s == arm:
             continue  # the movable receptacle's own arm moves with it
         gname = f"obstacle_{st.name}"
-        world.append(_strut_geom(gname, node_now(st.node_a), node_now(st.node_b), origin, rot))
+        world.append(_strut_geom(gname, frame.node_now(st.node_a), frame.node_now(st.node_b), frame.origin,
+                                 frame.rot))
         obstacles.append(gname)
+    return obstacles
 
-    # ----- end-effector on the mocap wrist ------------------------------------------
-    if wrist_pose is None:
-        pose = truss.local_pose(ins.strut, truss.vap_pose(ins.strut))
-    else:
-        pose = np.asarray(wrist_pose, dtype=float)
+
+def _add_end_effector(world: ET.Element, ee_root: ET.Element, truss, ins: Install, pose: np.ndarray, fovy: float,
+                      light_intensity: float, finger_joints: bool, left: int, rot: np.ndarray) -> None:
+    """The end-effector on the mocap wrist at ``pose``: compliant roll, cameras, housing
+    lights, the single install's carried node, and rigid fingers unless ``finger_joints``."""
     wrist = ET.SubElement(world, "body", {"name": "wrist", "mocap": "true", "pos": _fmt(pose[:3, 3]),
-                                          "quat": _fmt(_quat(pose[:3, :3]))})
+                                          "quat": _fmt(mat_to_quat(pose[:3, :3]))})
     ee = copy.deepcopy(ee_root.find("worldbody/body"))
     wrist.append(ee)
     roll = ee.find("joint[@name='ee_roll']")
@@ -364,6 +465,22 @@ def build_install_scene(plan: AssemblyPlan, number: int, *, gravity_scale: float
     roll.set("damping", f"{EE_ROLL_DAMPING:.9g}")
     for cam in ee.findall("camera"):
         cam.set("fovy", f"{fovy:.9g}")
+    _add_housing_lights(ee, light_intensity)
+    if ins.new_node is not None:
+        # Single install: the strut arrives with its free-end node pre-attached (paper §2);
+        # it rides on the end-effector at the end opposite the captured receptacle.
+        side = -1.0 if list(ins.receptacle_nodes)[0] == left else 1.0
+        centre = np.array([0.0, side * (C.END_EFFECTOR_LENGTH / 2 + C.RECEPTACLE_GROOVE_OFFSET), 0.0])
+        carried = ET.SubElement(ee, "body", {"name": "carried_node", "pos": _fmt(centre)})
+        for g in _node_body(truss, ins.new_node, f"node_{truss.node_names[ins.new_node]}", centre, centre,
+                            np.eye(3), rot):
+            carried.append(g)
+    if not finger_joints:
+        _make_fingers_rigid(ee)
+
+
+def _add_housing_lights(ee: ET.Element, light_intensity: float) -> None:
+    """A ring of spot lights around each camera, aimed along the tool X (paper §3)."""
     for side in ("l", "r"):
         site = ee.find(f"site[@name='cam_{side}']")
         cp = np.array([float(x) for x in site.get("pos").split()])
@@ -373,42 +490,42 @@ def build_install_scene(plan: AssemblyPlan, number: int, *, gravity_scale: float
             dif = C.LIGHT_DIFFUSE_AT_UNIT_INTENSITY * light_intensity
             ET.SubElement(ee, "light", {
                 "name": f"light_{side}{k}", "pos": _fmt(cp + off), "dir": "1 0 0", "mode": "fixed",
-                "diffuse": _fmt([dif] * 3), "specular": _fmt([0.1 * dif] * 3), "ambient": "0 0 0",
-                "cutoff": f"{C.LIGHT_CUTOFF_DEG}", "exponent": f"{C.LIGHT_EXPONENT}",
+                "diffuse": _fmt([dif] * 3), "specular": _fmt([LIGHT_SPECULAR_FRACTION * dif] * 3),
+                "ambient": "0 0 0", "cutoff": f"{C.LIGHT_CUTOFF_DEG}", "exponent": f"{C.LIGHT_EXPONENT}",
                 "castshadow": "true", "attenuation": _fmt(C.LIGHT_ATTENUATION)})
-    if ins.new_node is not None:
-        # Single install: the strut arrives with its free-end node pre-attached (paper §2);
-        # it rides on the end-effector at the end opposite the captured receptacle.
-        side = -1.0 if rec_nodes[0] == left else 1.0
-        centre = np.array([0.0, side * (C.END_EFFECTOR_LENGTH / 2 + C.RECEPTACLE_GROOVE_OFFSET), 0.0])
-        carried = ET.SubElement(ee, "body", {"name": "carried_node", "pos": _fmt(centre)})
-        for g in _node_body(truss, ins.new_node, f"node_{truss.node_names[ins.new_node]}", centre, centre, eye, rot):
-            carried.append(g)
-    if not finger_joints:
-        for body in list(ee.findall("body")):
-            if body.get("name", "").startswith("finger_"):
-                pos = np.array([float(x) for x in body.get("pos").split()])
-                for g in body.findall("geom"):
-                    gp = np.array([float(x) for x in g.get("pos").split()])
-                    g.set("pos", _fmt(gp + pos))
-                    g.set("class", "finger")
-                    ee.append(g)
-                ee.remove(body)
 
-    # ----- contacts: explicit pairs only ---------------------------------------------
+
+def _make_fingers_rigid(ee: ET.Element) -> None:
+    """Move the finger bodies' geoms into the end-effector body (no finger joints)."""
+    for body in list(ee.findall("body")):
+        if body.get("name", "").startswith("finger_"):
+            pos = np.array([float(x) for x in body.get("pos").split()])
+            for g in body.findall("geom"):
+                gp = np.array([float(x) for x in g.get("pos").split()])
+                g.set("pos", _fmt(gp + pos))
+                g.set("class", "finger")
+                ee.append(g)
+            ee.remove(body)
+
+
+def _add_contacts(root: ET.Element, truss, strut: int, sides: dict[str, int], obstacles: list[str]) -> None:
+    """Explicit contact pairs only: finger jaws and chamfers against their own
+    receptacle's groove, and the end-effector's collision proxies against ``obstacles``."""
     contact = ET.SubElement(root, "contact")
     for side, n in sides.items():
-        groove = f"node_{truss.node_names[n]}_rec{ins.strut}_groove_proxy"
+        groove = f"node_{truss.node_names[n]}_rec{strut}_groove_proxy"
         for part in ("jaw", "chamfer"):
             for f in ("upper", "lower"):
                 ET.SubElement(contact, "pair", {"geom1": f"{part}_{side}_{f}", "geom2": groove,
-                                                "condim": "3", "friction": "0.3 0.3 0.005 0.0001 0.0001"})
-    if obstacle_pairs:
-        for ob in obstacles:
-            for proxy in ("ee_beam", "housing_l", "housing_r", "carried_strut"):
-                ET.SubElement(contact, "pair", {"geom1": proxy, "geom2": ob, "condim": "1"})
+                                                "condim": "3", "friction": _fmt(FINGER_FRICTION)})
+    for ob in obstacles:
+        for proxy in ("ee_beam", "housing_l", "housing_r", "carried_strut"):
+            ET.SubElement(contact, "pair", {"geom1": proxy, "geom2": ob, "condim": "1"})
 
-    # ----- sensors, actuators, keyframe ----------------------------------------------
+
+def _add_sensors_actuators_keyframe(root: ET.Element, finger_joints: bool, movable: MovableInfo | None,
+                                    pose: np.ndarray) -> None:
+    """The wrist force-torque sensor, the finger actuators and the ``vap`` keyframe."""
     sensor = ET.SubElement(root, "sensor")
     ET.SubElement(sensor, "force", {"name": "wrist_force", "site": "wrist_ft"})
     ET.SubElement(sensor, "torque", {"name": "wrist_torque", "site": "wrist_ft"})
@@ -418,7 +535,7 @@ def build_install_scene(plan: AssemblyPlan, number: int, *, gravity_scale: float
             for f in ("upper", "lower"):
                 lo, hi = (-C.FINGER_STROKE_IN * C.INCH, 0.0) if f == "upper" else (0.0, C.FINGER_STROKE_IN * C.INCH)
                 ET.SubElement(act, "position", {"name": f"finger_{side}_{f}", "joint": f"finger_{side}_{f}",
-                                                "kp": "2000", "ctrlrange": _fmt([lo, hi])})
+                                                "kp": f"{FINGER_KP:.9g}", "ctrlrange": _fmt([lo, hi])})
     qpos = [0.0]  # ee_roll
     if finger_joints:
         qpos += [0.0] * 4
@@ -427,14 +544,7 @@ def build_install_scene(plan: AssemblyPlan, number: int, *, gravity_scale: float
         qpos = list(movable.q_static) + qpos
     keyframe = ET.SubElement(root, "keyframe")
     ET.SubElement(keyframe, "key", {"name": "vap", "qpos": _fmt(qpos), "mpos": _fmt(pose[:3, 3]),
-                                    "mquat": _fmt(_quat(pose[:3, :3]))})
-    ET.indent(root)
-    xml = ET.tostring(root, encoding="unicode")
-    if movable is not None:
-        xml = _settle_springref(xml, movable)
-    return InstallScene(xml=xml, install=ins, frame_origin=np.asarray(origin), frame_rot=np.asarray(rot),
-                        gravity_scale=gs, lens=lens, movable=movable, receptacle_sides=sides,
-                        obstacles=obstacles, wrist_pose=pose)
+                                    "mquat": _fmt(mat_to_quat(pose[:3, :3]))})
 
 
 def _settle_springref(xml: str, movable: MovableInfo) -> str:
@@ -445,8 +555,6 @@ def _settle_springref(xml: str, movable: MovableInfo) -> str:
     (``qfrc_bias`` at rest is minus the generalized gravity force), so the static
     equilibrium of the compiled model is the frame model's sag.
     """
-    import mujoco
-
     model = mujoco.MjModel.from_xml_string(xml)
     data = mujoco.MjData(model)
     names = ["movable_hinge0", "movable_hinge1", "movable_slide"]
@@ -537,8 +645,6 @@ def measure_capture_zone(model, data, side: str = "l") -> dict[str, float]:
         ``groove_width``, and the derived margins ``margin_x_contact``,
         ``margin_x``, ``margin_y``, ``margin_z_contact``, ``margin_z``.
     """
-    import mujoco
-
     def gid(name):
         i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
         if i < 0:

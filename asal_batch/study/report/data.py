@@ -1,0 +1,205 @@
+"""A results directory as the report reads it, and the per-capture errors.
+
+:func:`load_run` reads the outcome table, the manifest and the resolved
+``study.toml`` beside them (sweep factors and each point's configuration);
+:func:`capture_errors` turns the outcome table into one row per finger pair that
+closed. The helpers here label points and pool rows for the tables and figures.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from asal_batch import constants as C
+from asal_batch.study.config import load_study
+from asal_batch.study.store import StoreError, load_results, read_manifest
+from asal_batch.study.summary import SCENARIO_ORDER, wilson_interval
+
+#: Tool axes of the capture errors.
+AXES = ("x", "y", "z")
+#: The paper's capture zones, per side [in] (paper §3).
+PAPER_MARGIN_IN = {"x": C.CAPTURE_MARGIN_X_IN, "y": C.CAPTURE_MARGIN_Y_IN, "z": C.CAPTURE_MARGIN_Z_IN}
+#: Percentile of |capture error| compared with the capture zone (3 sigma of a normal error).
+CAPTURE_PERCENTILE = 99.7
+
+
+@dataclasses.dataclass
+class RunData:
+    """A results directory read for the report.
+
+    Attributes:
+        root: The results directory.
+        df: The outcome table (:func:`asal_batch.study.store.load_results`).
+        manifest: The run's manifest.
+        name: Study name.
+        description: Study description ("" when unknown).
+        method: Sweep method, or ``None`` for a single point (or an unknown study).
+        factors: Swept EpisodeConfig fields, in file order.
+        levels: Grid values of each factor in file order (empty for sampled sweeps).
+        points: Point index -> the overrides of that point (only points with rows).
+        configs: Point index -> its EpisodeConfig (empty when study.toml is unknown).
+        notes: What the reader of the report should know about the data.
+    """
+
+    root: Path
+    df: pd.DataFrame
+    manifest: dict
+    name: str
+    description: str
+    method: str | None
+    factors: list[str]
+    levels: dict[str, tuple]
+    points: dict[int, dict]
+    configs: dict[int, Any]
+    notes: list[str]
+
+    @property
+    def multi_factor(self) -> bool:
+        """A sweep the sensitivity indices apply to: sampled, or a grid of >= 2 factors."""
+        if self.method is None or not self.factors:
+            return False
+        return self.method != "grid" or len(self.factors) >= 2
+
+    def margin(self, point: int, axis: str) -> float:
+        """The capture margin [in] of ``axis`` at ``point`` (the paper's when unknown)."""
+        cfg = self.configs.get(point)
+        return float(getattr(cfg, f"capture_margin_{axis}_in")) if cfg is not None else PAPER_MARGIN_IN[axis]
+
+
+def load_run(results_dir: str | os.PathLike, allow_partial: bool = False) -> RunData:
+    """Read a results directory: the outcome table, the manifest and the resolved study.
+
+    Args:
+        results_dir: Directory written by ``asal-batch run``.
+        allow_partial: Accept a run that has not finished (its completed batches).
+
+    Returns:
+        The :class:`RunData`.
+
+    Raises:
+        StoreError: When the directory does not exist, is no results directory, is
+            incomplete (without ``allow_partial``), or its study.toml disagrees with
+            its manifest.
+    """
+    root = Path(results_dir)
+    if not root.exists():
+        raise StoreError(f"results directory {str(root)!r} does not exist")
+    if not root.is_dir():
+        raise StoreError(f"{str(root)!r} is a file, not a results directory")
+    manifest = read_manifest(root)
+    expected = manifest["points"] * manifest["batches_per_point"]
+    if len(manifest["parts"]) < expected and not allow_partial:
+        raise StoreError(f"{root}: the run is incomplete ({len(manifest['parts'])} of {expected} batches); "
+                         "continue it with asal-batch run STUDY.toml --resume, or report what is there "
+                         "with --partial")
+    df = load_results(root, allow_partial=allow_partial)
+    notes = []
+    if len(manifest["parts"]) < expected:
+        notes.append(f"The run is incomplete: {len(manifest['parts'])} of {expected} batches are reported.")
+
+    study, study_path = None, root / "study.toml"
+    if study_path.is_file():
+        try:
+            study = load_study(study_path)
+        except ValueError as exc:
+            notes.append(f"`study.toml` could not be loaded ({exc}); sweep factors are unknown and the paper's "
+                         "capture margins are assumed.")
+    else:
+        notes.append("There is no `study.toml` (it is written when the run completes); sweep factors are "
+                     "unknown and the paper's capture margins are assumed.")
+    present = sorted(int(p) for p in df["point"].unique())
+    if study is not None:
+        all_points = study.points()
+        if study.name != manifest.get("study"):
+            raise StoreError(f"{study_path} is the study {study.name!r} but {root / 'manifest.json'} holds "
+                             f"{manifest.get('study')!r}: the two come from different runs")
+        if len(all_points) != manifest["points"]:
+            raise StoreError(f"{study_path} describes {len(all_points)} study points but {root / 'manifest.json'} "
+                             f"{manifest['points']}: the two come from different runs")
+        points = {p: all_points[p] for p in present}
+        configs = {p: study.config.replace(**all_points[p]) for p in present}
+        sweep = study.sweep
+        method = sweep.method if sweep is not None else None
+        factors = [name for name, _ in sweep.factors] if sweep is not None else []
+        levels = {name: tuple(v) for name, v in sweep.factors} if sweep is not None and method == "grid" else {}
+        name, description = study.name, study.description
+    else:
+        points = {p: {} for p in present}
+        configs, method, factors, levels = {}, None, [], {}
+        name, description = str(manifest.get("study", root.name)), ""
+    return RunData(root=root, df=df, manifest=manifest, name=name, description=description, method=method,
+                   factors=factors, levels=levels, points=points, configs=configs, notes=notes)
+
+
+def fmt_value(v: Any) -> str:
+    """A factor value for a label: floats to 4 significant digits."""
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def point_label(run: RunData, point: int) -> str:
+    """``"3: lighting='fixed', fixed_intensity=1.5"``: a point and its overrides."""
+    over = run.points.get(point, {})
+    desc = ", ".join(f"{k}={fmt_value(v)}" for k, v in over.items())
+    return f"{point}: {desc}" if desc else f"point {point}"
+
+
+def capture_errors(df: pd.DataFrame) -> pd.DataFrame:
+    """The absolute capture errors of every finger pair that closed, one row per capture.
+
+    Args:
+        df: The outcome table.
+
+    Returns:
+        Columns ``point``, ``install``, ``episode``, ``scenario``, ``side`` (``l``/``r``)
+        and ``x``, ``y``, ``z``: |receptacle - finger centre| [in] when those fingers
+        closed. A side without a receptacle holds NaN in the outcome table and a side
+        whose fingers never closed (the episode failed before the grasp) keeps the
+        grasp state's initial zeros on all three axes: neither is a capture, and both
+        are left out.
+    """
+    frames = []
+    for side in "lr":
+        cols = [f"capture_err_{a}_{side}_in" for a in AXES]
+        if not all(c in df.columns for c in cols):
+            continue
+        e = df[cols].to_numpy(float)
+        ok = np.isfinite(e).all(axis=1) & (e != 0.0).any(axis=1)
+        sub = df.loc[ok, ["point", "install", "episode", "scenario"]].copy()
+        sub["side"] = side
+        for a, col in zip(AXES, cols):
+            sub[a] = np.abs(df.loc[ok, col].to_numpy(float))
+        frames.append(sub)
+    if not frames:
+        return pd.DataFrame(columns=["point", "install", "episode", "scenario", "side", *AXES])
+    return pd.concat(frames, ignore_index=True).sort_values(["point", "episode", "side"], kind="stable")
+
+
+def ordered_scenarios(values) -> list[str]:
+    """The scenarios among ``values`` in the paper's order; others follow, sorted."""
+    present = set(values)
+    return [s for s in SCENARIO_ORDER if s in present] + sorted(present - set(SCENARIO_ORDER))
+
+
+def with_factors(run: RunData, frame: pd.DataFrame) -> pd.DataFrame:
+    """``frame`` (with a ``point`` column) with the factor columns inserted after it."""
+    frame = frame.copy()
+    for k, f in enumerate(run.factors):
+        frame.insert(1 + k, f, [run.points[int(p)].get(f) for p in frame["point"]])
+    return frame
+
+
+def pooled_success(g: pd.DataFrame) -> dict:
+    """Episodes, successes and success % (with its 95 % Wilson interval) of rows pooled."""
+    k, n = int(g["successes"].sum()), int(g["episodes"].sum())
+    lo, hi = wilson_interval(k, n)
+    return {"episodes": n, "successes": k, "success_pct": 100.0 * k / n if n else math.nan,
+            "ci_low_pct": 100.0 * lo, "ci_high_pct": 100.0 * hi}
