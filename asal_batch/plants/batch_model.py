@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import functools
 
+import mujoco
 import numpy as np
 
 from asal_batch import constants as C
@@ -118,7 +119,6 @@ def template_xml() -> str:
 
 def compile_template():
     """A freshly compiled template ``mujoco.MjModel`` (callers may modify it)."""
-    import mujoco
 
     return mujoco.MjModel.from_xml_string(template_xml())
 

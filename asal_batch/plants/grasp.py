@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 
 from asal_batch.guidance import procedure as P
@@ -187,7 +188,6 @@ def _native_decide(cfg, table, params, plan, gs, obs, p_true, r_true, p_prev, k)
 def _native_models(fields, B: int):
     """One compiled template ``MjModel`` with its episode's fields, and its ``MjData``
     at the spring rest positions, per episode."""
-    import mujoco
 
     models, datas = [], []
     for i in range(B):
@@ -210,7 +210,6 @@ def _native_move(models, datas, active, ps, qs) -> dict:
         receptacle orientations, the site positions and the force-torque reading
         averaged over the settling substeps.
     """
-    import mujoco
 
     B = len(models)
     obs = {"xmat_ee": np.zeros((B, 3, 3)), "site_xpos": np.zeros((B, 5, 3)),

@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+import cv2
 import numpy as np
 
 from asal_batch import constants as C
@@ -139,7 +140,6 @@ def bloom(charge: np.ndarray, params: CCDParams) -> np.ndarray:
     Returns:
         (H, W) charge clipped to [0, 1], bloomed pixels at 1.
     """
-    import cv2
 
     q = np.asarray(charge, dtype=np.float32)
     out = np.clip(q, 0.0, 1.0)
@@ -179,7 +179,6 @@ def expose(frame: np.ndarray, params: CCDParams = CCDParams(), rng: np.random.Ge
     Returns:
         (H, W) uint8 grey image.
     """
-    import cv2
 
     rng = np.random.default_rng(seed) if rng is None else rng
     grey = to_linear_grey(frame)

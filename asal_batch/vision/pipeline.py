@@ -29,9 +29,6 @@ tell which is wanted).
 
 Frames: camera frame with OpenCV axes (x right, y down, z forward), metres;
 object frame = target frame (u, v, w = outward normal), origin the target centre.
-
-OpenCV is imported inside the functions that use it, so the parameters and
-expectations of this module load without it.
 """
 
 from __future__ import annotations
@@ -40,6 +37,7 @@ import dataclasses
 import itertools
 from collections.abc import Sequence
 
+import cv2
 import numpy as np
 
 from asal_batch import constants as C
@@ -365,7 +363,6 @@ def identify(points: np.ndarray, areas: np.ndarray, params: PipelineParams) -> P
     Returns:
         The :class:`Pattern` (``blob_indices`` local to ``points``), or None.
     """
-    import cv2
 
     if areas.max() > params.size_ratio_max * max(areas.min(), 1):
         return None
@@ -418,7 +415,6 @@ def find_blobs(image: np.ndarray, params: PipelineParams = PipelineParams()) -> 
     Returns:
         ``(blobs, threshold)``.
     """
-    import cv2
 
     grey = _grey(image)
     thr = float(params.min_threshold)
@@ -479,7 +475,6 @@ def find_blobs(image: np.ndarray, params: PipelineParams = PipelineParams()) -> 
 
 
 def _grey(image: np.ndarray) -> np.ndarray:
-    import cv2
 
     a = np.asarray(image)
     if a.ndim == 3:
@@ -638,7 +633,6 @@ def _solve(dots_px: np.ndarray, lens: str):
 
     None when IPPE finds no pose or puts the target behind the camera.
     """
-    import cv2
 
     n_sol, rvecs, tvecs, errs = cv2.solvePnPGeneric(
         OBJECT_POINTS.astype(np.float64), np.asarray(dots_px, dtype=np.float64), camera_matrix(lens), None,
@@ -657,7 +651,6 @@ def _solve(dots_px: np.ndarray, lens: str):
 
 def _angles(rvec: np.ndarray) -> np.ndarray:
     """(roll, pitch, yaw) of a target pose, as noise.target_angles defines them."""
-    import cv2
 
     r, _ = cv2.Rodrigues(np.asarray(rvec, dtype=float))
     u_c, n_c = r[:, 0], r[:, 2]
@@ -700,7 +693,6 @@ def annotate(image: np.ndarray, result: PoseResult, axis_length: float = 0.75 * 
         solution 1 (thin; ``cv2.drawFrameAxes`` colours are BGR, so on this RGB
         image x shows blue and z red), and the status line.
     """
-    import cv2
 
     a = np.asarray(image)
     out = cv2.cvtColor(a, cv2.COLOR_GRAY2RGB) if a.ndim == 2 else a.copy()

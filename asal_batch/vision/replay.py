@@ -16,6 +16,12 @@ import contextlib
 import os
 import sys
 
+import jax
+import numpy as np
+
+from asal_batch.study.config import load_study, resolve_plan
+from asal_batch.study.sweep import point_configs
+
 SENSOR_CHOICES = ("vision", "noise")
 
 
@@ -35,12 +41,6 @@ def add_replay_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_replay(args: argparse.Namespace) -> int:
     """Run ``asal-batch replay``; user errors raise ValueError (one line from the CLI)."""
-    import jax
-    import numpy as np
-
-    from asal_batch.study.config import load_study, resolve_plan
-    from asal_batch.study.sweep import point_configs
-
     study = load_study(args.study)
     points = study.points()
     if not 0 <= args.point < len(points):
