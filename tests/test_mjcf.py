@@ -192,7 +192,9 @@ def test_pyproject_ships_every_package_and_the_mjcf_parts():
 
     root = Path(__file__).resolve().parents[1]
     tool = tomllib.loads((root / "pyproject.toml").read_text(encoding="utf-8"))["tool"]["setuptools"]
-    found = {".".join(p.relative_to(root).parent.parts) for p in (root / "asal_batch").rglob("__init__.py")}
+    # Every folder that holds code or data (truss/data holds the assembly script).
+    found = {".".join(p.relative_to(root).parent.parts) for p in (root / "asal_batch").rglob("*")
+             if p.is_file() and "__pycache__" not in p.parts and not p.name.endswith(".egg-info")}
     assert set(tool["packages"]) == found | {"asal_batch.mjcf"}
     src = root / tool["package-dir"]["asal_batch.mjcf"]
     assert sorted(p.name for p in src.glob("*.xml")) == sorted(p.name for p in mjcf_dir().glob("*.xml"))
