@@ -1,11 +1,11 @@
 """Target fabrication study: success and capture error vs dot placement error, per mask.
 
 Reads a run of ``studies/fabrication.toml`` (factors ``dot_position_sigma_in`` x
-``mask_shift_sigma_in``), prints one row per point and draws
+``target_mask``), prints one row per point and draws
 
 * ``fabrication_success.png``: success % (95 % Wilson interval) against the dot
-  placement sigma, one line per mask (rolled-back 0 in vs laminated 0.03 in shift,
-  paper §7, fig. 23);
+  placement sigma, one line per mask (rolled-back vs laminated, its masks
+  occasionally misaligned, paper §7, fig. 23);
 * ``fabrication_capture.png``: the 95th percentile of |capture error| per axis
   against the dot sigma, with the paper's capture margins (§3) for scale: how much
   of each margin the fabrication errors consume.
@@ -17,12 +17,12 @@ from __future__ import annotations
 
 import _common as C
 
-DOT, MASK = "dot_position_sigma_in", "mask_shift_sigma_in"
+DOT, MASK = "dot_position_sigma_in", "target_mask"
 
 
-def mask_label(shift: float) -> str:
-    """Legend text of a mask shift sigma."""
-    return "rolled-back mask (no shift)" if shift == 0 else f"laminated mask, shift sigma {shift:g} in"
+def mask_label(mask: str) -> str:
+    """Legend text of a target mask."""
+    return "rolled-back mask (never shifts)" if mask == "rolled" else "laminated mask (occasionally misaligned)"
 
 
 def main(argv=None) -> int:
@@ -36,8 +36,8 @@ def main(argv=None) -> int:
                   "target fabrication: one row per point (capture error p95 = 95th percentile of |error| [in])")
 
     fig, (ax,) = C.figure()
-    for shift, g in table.groupby(MASK):
-        C.success_errorbar(ax, C.axis_values(g, DOT), g, label=mask_label(shift))
+    for mask, g in table.groupby(MASK, sort=False):
+        C.success_errorbar(ax, C.axis_values(g, DOT), g, label=mask_label(mask))
     C.success_axis(ax, table)
     ax.set_xlabel("dot placement error sigma per dot and axis [in]")
     ax.set_title("Success vs target fabrication error")
@@ -47,9 +47,9 @@ def main(argv=None) -> int:
 
     fig, axes = C.figure(ncols=3, width=4.2)
     for ax, axis in zip(axes, C.AXES):
-        for (shift, g), style in zip(table.groupby(MASK), ("-o", "--s")):
+        for (mask, g), style in zip(table.groupby(MASK, sort=False), ("-o", "--s")):
             ax.plot(C.axis_values(g, DOT), g[f"capture_err_{axis}_p95_in"], style, color=C.AXIS_COLOURS[axis],
-                    label=mask_label(shift))
+                    label=mask_label(mask))
         ax.axhline(C.PAPER_MARGIN_IN[axis], color="k", lw=1, ls=":",
                    label=f"capture margin +/-{C.PAPER_MARGIN_IN[axis]} in (paper §3)")
         ax.set_ylim(0, 1.1 * C.PAPER_MARGIN_IN[axis])

@@ -247,9 +247,6 @@ DIRECT_SEPARATION_TOLERANCE_IN = 0.25
 #: Range closed per image in the tracking approach (paper §9) [in]. choice: images
 #: at video rate while the robot moves; 0.5 in keeps the approach's tick budget.
 TRACKING_STEP_IN = 0.5
-#: Error of the operator's graphic overlay on the digitised image (paper §6), per
-#: axis [in]. choice.
-OPERATOR_OVERLAY_SIGMA_IN = 0.05
 #: Extent of the cross-fire beam's "receptacle present" reading along the strut
 #: axis (tool Y) [in]: the receptacle body blocks the beam while its groove centre
 #: is within this distance of it. choice.
@@ -357,3 +354,61 @@ def fovy_deg(lens: str = DEFAULT_LENS) -> float:
 #: Y capture margins [in] that ``analysis/paper_claims.py`` runs besides the paper's
 #: (+/-0.25 in, §3). choice: from a tenth of it, where capture fails, to twice it.
 PAPER_CLAIMS_Y_MARGINS_IN = (0.02, 0.05, 0.1, 0.25, 0.5)
+
+
+# ---------------------------------------------------------------------------
+# The operator's human errors (paper §6, §7 name the interventions, never their accuracy)
+# ---------------------------------------------------------------------------
+#: Error of the operator's graphic overlay placed on the digitised image (paper §6:
+#: "the operator positions a graphical target overlay over a digitized target
+#: image"), standard deviation per image axis of the overlay's centre and of its
+#: size measured at the pattern's edge [px]. choice: a trained operator sets the
+#: overlay to about a tenth of a 0.25 in dot's image (18 px across at 12 in, 38 px
+#: at 5.75 in with the 12 mm lens).
+OPERATOR_OVERLAY_PX = 2.0
+#: Residual error of the fingers after the operator's manual repositioning (paper §6:
+#: "the system requests manual assistance to reposition the receptacle fingers"),
+#: per tool axis [in]. choice: the operator jogs the fingers watching the video and
+#: the cross-fire bit, to about a tenth of an inch; the capture zone then decides.
+OPERATOR_ASSIST_RESIDUAL_IN = 0.1
+#: Mean wait before the operator attends to a request (paper §6: the system
+#: "requests" confirmation or assistance) [s], drawn per request from an exponential
+#: (human response times are right-skewed). choice: an operator at the console
+#: watching the assembly; the handling itself is ``operator_time``.
+OPERATOR_RESPONSE_S = 10.0
+
+# ---------------------------------------------------------------------------
+# Robot absolute error that does not cancel (paper §1.1 "robot inaccuracies", §8)
+# ---------------------------------------------------------------------------
+#: Amplitude of the smooth part of the arm's absolute positioning error, standard
+#: deviation per axis at any point of the workspace [in]. choice: an uncalibrated
+#: 1990s six-axis arm is accurate to a few millimetres; 0.1 in (2.5 mm) varies over
+#: the workspace on top of the rigid 0.25 in offset (``robot_bias_sigma``).
+ROBOT_FIELD_SIGMA_IN = 0.1
+#: Correlation length of that error over the workspace [in] (Gaussian covariance
+#: exp(-d^2 / (2 L^2))). choice: joint-angle and link errors change the tool error
+#: over a third of the 60 in reach (paper §1.1).
+ROBOT_FIELD_LENGTH_IN = 20.0
+#: Random Fourier features of the error field drawn per episode. choice: 16 cosines
+#: give a smooth field with the stated covariance at negligible cost.
+ROBOT_FIELD_FEATURES = 16
+
+# ---------------------------------------------------------------------------
+# Lamps that fail and masks knocked loose (paper §6, §7)
+# ---------------------------------------------------------------------------
+#: Largest mean size of a laminated mask's misalignment [in]. choice: half the
+#: 2 in backing plate (``TARGET_PLATE_WIDTH_IN``); a mask moved farther is no longer on its target.
+MASK_MISALIGN_MAX_IN = 1.0
+#: Mean size of a laminated mask's misalignment by incidental contact [in] (paper
+#: §7: "an occasional target mask would be misaligned"; the paper gives no size).
+#: choice: 0.25 in, the paper's measured translation accuracy and the Y (vee-groove)
+#: capture margin: large against every other target error (dots 0.01 in), so a
+#: misaligned mask alone can spend the Y margin.
+MASK_MISALIGN_IN = 0.25
+#: Relative spread of that size: uniform in ``[1 - s, 1 + s]`` times the mean, in a
+#: direction uniform in the target plane. choice: 0.5, contact knocks a mask by
+#: different amounts (0.125-0.375 in at the default mean), some harmless, some not.
+MASK_MISALIGN_SPREAD = 0.5
+#: Probability that a laminated target's mask is misaligned in an episode. choice:
+#: 0.05, "occasional" (paper §7): about one install in ten with two targets has one.
+MASK_MISALIGN_PROB = 0.05

@@ -36,6 +36,16 @@ SCENARIO_NAMES = ("single", "direct", "greater", "less")
 MAX_OBSTACLES = 12
 
 
+#: ``[config]`` keys of earlier versions -> why they went and what replaces them (the
+#: study loader's message for a file that still names one).
+REMOVED_CONFIG_KEYS = {
+    "mask_shift_sigma_in": "mask_shift_sigma_in was removed: the mask problem of paper §7 is an occasional large "
+                           "misalignment, not a small shift on every target; write target_mask = \"laminated\" "
+                           "(with mask_misalign_prob, mask_misalign_in), or target_mask = \"rolled\" (the default, "
+                           "never shifts) for 0",
+}
+
+
 @dataclasses.dataclass(frozen=True)
 class EpisodeConfig:
     """Distributions and procedure settings of a study point (static, hashable).
@@ -53,18 +63,23 @@ class EpisodeConfig:
     vibration_sigma: float = 0.1e-3  # choice: structure jitter at each image (paper §1.1 "random vibrations")
     # --- targets ---------------------------------------------------------------
     dot_position_sigma_in: float = 0.01  # choice: dot placement on the hand-laid tape, per dot and axis (paper §3)
-    mask_shift_sigma_in: float = 0.0  # paper §7/fig. 23: rolled-back mask no longer shifts; 0.03 for laminated
+    target_mask: str = "rolled"  # paper §7, fig. 23: "rolled" over the backing never shifts; "laminated" is knocked loose
+    mask_misalign_prob: float = C.MASK_MISALIGN_PROB  # choice: per laminated target and episode, "occasional" (§7)
+    mask_misalign_in: float = C.MASK_MISALIGN_IN  # choice: mean size of a misalignment [in], uniform +/-50 %, any direction
     target_pattern: str = "paper"  # "paper": opposite-side targets also match (§7); "keyed": our key dot tells them apart
     # --- lighting and camera ------------------------------------------------------
     lighting: str = "variable"  # paper §7: variable intensity; "fixed" for one level
     fixed_intensity: float = 1.0  # paper §7: the level that suits 12 in
+    lamp_failure_prob: float = 0.0  # paper §6: the illumination can fail; choice: per lamp and episode, 0 = lamps work
     shadow_scale: float = 1.0  # paper §3: off-axis lighting shadows (1 = noise-model default)
     lens: str = C.DEFAULT_LENS  # paper §3: 12 mm chosen; "6mm" fits too
     camera_mount_sigma: float = 1.0e-3  # choice: hand-eye calibration of the 1996 cameras, ~0.04 in per axis
     camera_mount_rot_sigma_deg: float = 0.05  # choice
     # --- robot ---------------------------------------------------------------------
-    robot_bias_sigma: float = 0.25 * IN  # choice: absolute positioning error of the arm (paper §1.3), per axis
+    robot_bias_sigma: float = 0.25 * IN  # choice: rigid part of the arm's absolute error (§1.3), per axis
     robot_bias_rot_sigma_deg: float = 0.25  # choice
+    robot_field_sigma: float = C.ROBOT_FIELD_SIGMA_IN * IN  # choice: absolute error smooth over the workspace, per axis
+    robot_field_length: float = C.ROBOT_FIELD_LENGTH_IN * IN  # choice: its correlation length
     robot_move_sigma: float = 0.005 * IN  # choice: repeatability, fresh each move
     vap_arrival_sigma: float = 0.1 * IN  # choice: end of the planned gross motion, per axis
     vap_arrival_rot_sigma_deg: float = 0.1  # choice: its orientation error, per axis
@@ -83,9 +98,13 @@ class EpisodeConfig:
     capture_margin_z_in: float = C.CAPTURE_MARGIN_Z_IN  # paper §3: +/-0.8 in
     joint_tolerance_deg: float = C.JOINT_MATING_TOLERANCE_DEG  # paper §4
     relieve_roll: bool = True  # paper §5.2: relieve roll loads with force-torque
+    collision_recovery: str = "operator"  # paper §6: "operator" suspends, aborts to the VAP, re-initiates; "abort" fails
     # --- operator (paper §6, §7) -------------------------------------------------------
     operator_confirm_catch: float = 0.9  # choice: operator spots a wrong target when asked to confirm
     operator_assist_success: float = 0.9  # choice: manual repositioning puts the fingers right
+    operator_overlay_px: float = C.OPERATOR_OVERLAY_PX  # choice: overlay error on the image (§6), px
+    operator_assist_residual_in: float = C.OPERATOR_ASSIST_RESIDUAL_IN  # choice: finger error after it (§6)
+    operator_response_time: float = C.OPERATOR_RESPONSE_S  # choice: s, mean wait per request (§6)
     operator_retry: bool = True  # paper §6: after an abort the operator may re-run vision guidance
     max_attempts: int = 2  # choice: one retry from the VAP
     # --- robot time (choices, 1996 hardware) -----------------------------------------------
@@ -117,7 +136,9 @@ class EpisodeConfig:
                 values[f.name] = jnp.asarray(v, jnp.float32)
         values["variable_lighting"] = jnp.asarray(self.lighting == "variable")
         values["pattern_paper"] = jnp.asarray(self.target_pattern == "paper")
+        values["mask_laminated"] = jnp.asarray(self.target_mask == "laminated")
         values["tracking"] = jnp.asarray(self.approach == "tracking")
+        values["collision_operator"] = jnp.asarray(self.collision_recovery == "operator")
         values["f_px"] = jnp.asarray(C.focal_px(self.lens), jnp.float32)
         return Knobs(values)
 
@@ -146,7 +167,9 @@ class Knobs:
 
 def _check_config(cfg: EpisodeConfig) -> None:
     choices = {"target_pattern": ("paper", "keyed"), "lighting": ("variable", "fixed"),
-               "lens": tuple(C.LENS_FOCAL_MM), "approach": ("incremental", "tracking")}
+               "target_mask": ("rolled", "laminated"),
+               "lens": tuple(C.LENS_FOCAL_MM), "approach": ("incremental", "tracking"),
+               "collision_recovery": ("operator", "abort")}
     for key, allowed in choices.items():
         if getattr(cfg, key) not in allowed:
             raise ValueError(f"{key} = {getattr(cfg, key)!r} is not allowed; choose one of {list(allowed)}")
@@ -158,13 +181,16 @@ def _check_config(cfg: EpisodeConfig) -> None:
             raise ValueError(f"{f.name} = {v!r} must be a finite number")
         if v < 0:
             raise ValueError(f"{f.name} = {v!r} must be >= 0")
-    for name in ("operator_confirm_catch", "operator_assist_success"):
+    for name in ("operator_confirm_catch", "operator_assist_success", "lamp_failure_prob", "mask_misalign_prob"):
         if getattr(cfg, name) > 1:
             raise ValueError(f"{name} = {getattr(cfg, name)!r} is a probability in [0, 1]")
     for name in ("approach_step_in", "speed", "turn_rate_deg", "capture_margin_x_in", "capture_margin_y_in",
-                 "capture_margin_z_in", "search_roll_step_deg", "search_yaw_step_deg"):
+                 "capture_margin_z_in", "search_roll_step_deg", "search_yaw_step_deg", "robot_field_length"):
         if getattr(cfg, name) <= 0:
             raise ValueError(f"{name} = {getattr(cfg, name)!r} must be > 0")
+    if cfg.mask_misalign_in > C.MASK_MISALIGN_MAX_IN:
+        raise ValueError(f"mask_misalign_in = {cfg.mask_misalign_in!r} must be at most {C.MASK_MISALIGN_MAX_IN} in "
+                         "(half the 2 in target plate: a mask moved farther is off its target)")
     if cfg.gravity_scale > C.GRAVITY_SCALE_MAX:
         raise ValueError(f"gravity_scale = {cfg.gravity_scale!r} must be at most {C.GRAVITY_SCALE_MAX} g "
                          "(the frame model is linear; 0 is orbit, 1 the laboratory)")
@@ -337,11 +363,20 @@ class EpisodeParams(NamedTuple):
         fab_shape: What the dot scatter does to a planar pose beyond the shift,
             (2, 3): pattern scale, anisotropy and residual (``fabrication_terms``).
         dot_offsets: Each dot's placement error in (u, v), (2, 5, 2) [m].
-        mask_shift: Shift of the whole mask in (u, v), (2, 2) [m].
+        mask_shift: Shift of the whole mask in (u, v), (2, 2) [m]: zero but where
+            a laminated mask was misaligned (paper §7).
+        mask_misaligned: (2,) bool: that target's laminated mask was knocked loose.
         intensity_scale: Multiplier of the lighting schedule (1 = nominal).
+        lamps: Output of each lamp of the two camera housings, (2,
+            LIGHTS_PER_HOUSING): 1 working, 0 failed for the episode (paper §6).
         shadow_scale: Shadow-bias multiplier.
         robot_bias: Absolute positioning error of the arm, (6,) [m, rad]
-            (translation, rotation vector), constant over the episode.
+            (translation, rotation vector), constant over the episode: a rigid
+            error of the robot's frame, which relative guidance largely cancels.
+        robot_field_freq: Wave vectors of the arm's smooth absolute error field,
+            (ROBOT_FIELD_FEATURES, 3) [rad/m] (:func:`asal_batch.guidance.frames.robot_field`).
+        robot_field_phase: Their phases (ROBOT_FIELD_FEATURES,) [rad].
+        robot_field_amp: Their amplitudes per axis (ROBOT_FIELD_FEATURES, 3) [m].
         vap_error: Arrival error at the VAP, (6,) [m, rad].
         cam_mount: Camera mounting errors (2, 6) [m, rad].
         ee_roll_stiffness: Wrist roll stiffness of this episode [N m/rad].
@@ -358,9 +393,14 @@ class EpisodeParams(NamedTuple):
     fab_shape: jnp.ndarray
     dot_offsets: jnp.ndarray
     mask_shift: jnp.ndarray
+    mask_misaligned: jnp.ndarray
     intensity_scale: jnp.ndarray
+    lamps: jnp.ndarray
     shadow_scale: jnp.ndarray
     robot_bias: jnp.ndarray
+    robot_field_freq: jnp.ndarray
+    robot_field_phase: jnp.ndarray
+    robot_field_amp: jnp.ndarray
     vap_error: jnp.ndarray
     cam_mount: jnp.ndarray
     ee_roll_stiffness: jnp.ndarray
@@ -372,6 +412,41 @@ def episode_key(seed: int, point: int, episode: int):
     """The PRNG key of one episode: depends only on (seed, point, episode index)."""
     k = jax.random.fold_in(jax.random.PRNGKey(seed), point)
     return jax.random.fold_in(k, episode)
+
+
+#: fold_in constants of the lamp and mask draws: new keys, so every earlier draw stays
+#: as it was; large, so that they replay no ``split(key, n)[i]``.
+_LAMP_STREAM = 0x6C616D70
+_MASK_STREAM = 0x6D61736B
+
+
+def _lamps_and_masks(cfg, key, has_rec):
+    """The episode's failed lamps (paper §6) and knocked-loose masks (paper §7).
+
+    Each of the ``LIGHTS_PER_HOUSING`` lamps of each housing fails for the episode
+    with ``lamp_failure_prob``. With the laminated mask each target present is
+    misaligned with ``mask_misalign_prob``: a rigid shift in a direction uniform in
+    the target plane, its size uniform in ``[1 - s, 1 + s] * mask_misalign_in``
+    (``s`` = ``constants.MASK_MISALIGN_SPREAD``); the rolled-back mask never shifts.
+
+    Args:
+        cfg: Configuration (:class:`Knobs`).
+        key: The episode key.
+        has_rec: (2,) bool, a target is present at that end.
+
+    Returns:
+        ``(lamps, misaligned, mask_shift)``: (2, LIGHTS_PER_HOUSING) lamp outputs,
+        (2,) bool, (2, 2) shifts in (u, v) [m].
+    """
+    lamps = (jax.random.uniform(jax.random.fold_in(key, _LAMP_STREAM), (2, C.LIGHTS_PER_HOUSING))
+             >= cfg.lamp_failure_prob).astype(jnp.float32)
+    k_hit, k_size, k_dir = jax.random.split(jax.random.fold_in(key, _MASK_STREAM), 3)
+    misaligned = cfg.mask_laminated & has_rec & (jax.random.uniform(k_hit, (2,)) < cfg.mask_misalign_prob)
+    size = cfg.mask_misalign_in * IN * (1.0 + C.MASK_MISALIGN_SPREAD
+                                        * jax.random.uniform(k_size, (2,), minval=-1.0, maxval=1.0))
+    ang = jax.random.uniform(k_dir, (2,), maxval=2.0 * jnp.pi)
+    shift = size[:, None] * jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=-1)
+    return lamps, misaligned, jnp.where(misaligned[:, None], shift, 0.0)
 
 
 def sample_episode(cfg: EpisodeConfig, table, key, install, episode) -> EpisodeParams:
@@ -402,10 +477,11 @@ def sample_episode(cfg: EpisodeConfig, table, key, install, episode) -> EpisodeP
     target_offset = jnp.where(has, gs * table.grav_target[install] + fab_pos + mis + base, 0.0)
     tilt = jnp.deg2rad(cfg.receptacle_axis_sigma_deg) * normal(ks[3], (2, 2))
     n_dots = len(C.TARGET_DOTS_IN)
-    # Each dot off its place (hand-laid tape, §3) and the whole mask shifted (§7): what a
-    # planar pose estimate makes of them is a shift plus shape terms (sensing.fabrication_terms).
+    # Each dot off its place (hand-laid tape, §3) and, rarely, a laminated mask knocked loose
+    # (§7): what a planar pose estimate makes of them is a shift plus shape terms
+    # (sensing.fabrication_terms). ks[5] drew the removed every-target mask shift: unused.
     dots = cfg.dot_position_sigma_in * IN * normal(ks[4], (2, n_dots, 2))
-    mask = cfg.mask_shift_sigma_in * IN * normal(ks[5], (2, 2))
+    lamps, misaligned, mask = _lamps_and_masks(cfg, key, table.has_rec[install])
     fab_bias, fab_shape = fabrication_terms(dots, mask)
     robot_bias = jnp.concatenate([cfg.robot_bias_sigma * normal(ks[6], (3,)),
                                   jnp.deg2rad(cfg.robot_bias_rot_sigma_deg) * normal(ks[7], (3,))])
@@ -415,12 +491,19 @@ def sample_episode(cfg: EpisodeConfig, table, key, install, episode) -> EpisodeP
                            jnp.deg2rad(cfg.camera_mount_rot_sigma_deg) * normal(ks[10], (2, 3))], axis=1)
     k_roll = cfg.ee_roll_stiffness * jnp.exp(cfg.ee_roll_stiffness_spread * normal(ks[11], ()))
     op = jax.random.uniform(jax.random.fold_in(key, 101), (8,))
+    # The arm's absolute error varying over the workspace: random Fourier features of a
+    # Gaussian covariance (frames.robot_field); new keys, so the draws above stay as they were.
+    n_feat = C.ROBOT_FIELD_FEATURES
+    field_freq = normal(jax.random.fold_in(key, 1831), (n_feat, 3)) / cfg.robot_field_length
+    field_phase = jax.random.uniform(jax.random.fold_in(key, 1832), (n_feat,), maxval=2 * jnp.pi)
+    field_amp = cfg.robot_field_sigma * normal(jax.random.fold_in(key, 1833), (n_feat, 3))
     return EpisodeParams(
         install=jnp.asarray(install, jnp.int32), episode=jnp.asarray(episode, jnp.int32),
         groove_offset=groove_offset, target_offset=target_offset, axis_tilt=tilt, fab_bias=fab_bias,
-        fab_shape=fab_shape, dot_offsets=dots, mask_shift=mask,
-        intensity_scale=jnp.ones(()), shadow_scale=jnp.asarray(cfg.shadow_scale, jnp.float32),
-        robot_bias=robot_bias, vap_error=vap_error, cam_mount=cam, ee_roll_stiffness=k_roll,
+        fab_shape=fab_shape, dot_offsets=dots, mask_shift=mask, mask_misaligned=misaligned,
+        intensity_scale=jnp.ones(()), lamps=lamps, shadow_scale=jnp.asarray(cfg.shadow_scale, jnp.float32),
+        robot_bias=robot_bias, robot_field_freq=field_freq, robot_field_phase=field_phase,
+        robot_field_amp=field_amp, vap_error=vap_error, cam_mount=cam, ee_roll_stiffness=k_roll,
         operator_u=op, key=jax.random.fold_in(key, 7))
 
 

@@ -109,7 +109,10 @@ class NoiseSensor:
 NOISE_SENSOR = NoiseSensor()
 #: Columns a retry adds to the aborted attempt's values (robot time also gets the return to the VAP).
 RETRY_CARRIED_COLUMNS = ("interventions_confirm", "interventions_manual_id", "interventions_assist",
-                         "interventions_abort", "search_steps", "approach_steps", "robot_time_s")
+                         "interventions_abort", "search_steps", "approach_steps", "robot_time_s",
+                         "collision_stops")
+#: Columns a retry keeps the largest of over the attempts.
+RETRY_MAX_COLUMNS = ("search_roll_max_deg", "search_yaw_max_deg")
 
 
 class Runner:
@@ -197,10 +200,16 @@ class Runner:
         # Paper §6: after an abort the system releases, returns to the VAP and the
         # operator may re-initiate vision guidance. Same episode, fresh sensor noise.
         for k in range(1, int(cfg.max_attempts) if cfg.operator_retry else 1):
-            again = (df.failure == "aborted_by_operator").values
+            # A collision stop the operator recovers is an abort to the VAP too (paper §6).
+            again = (df.failure == "aborted_by_operator").values | \
+                ((df.failure == "collision_approach").values & (cfg.collision_recovery == "operator"))
             if not again.any():
                 break
             retry = params._replace(key=jax.vmap(lambda kk: jax.random.fold_in(kk, 1000 + k))(params.key))
+            # The operator decides afresh on the retry (the first attempt's draws would
+            # repeat the same confirmation and the same failed repositioning).
+            fresh = jax.vmap(lambda kk: jax.random.uniform(jax.random.fold_in(kk, 1838), (8,)))
+            retry = retry._replace(operator_u=fresh(retry.key))
             # A jitted batch keeps its shape (one compile); a per-episode sensor re-runs
             # only the aborted episodes.
             sel = np.nonzero(again)[0] if sensor.retries_subset else None
@@ -209,14 +218,21 @@ class Runner:
                 df2.index = df.index[sel]
             else:
                 df2 = df2[again]
-            back = cfg.vap_return_time
-            prev = df.loc[again]
-            for c in RETRY_CARRIED_COLUMNS:
-                df2[c] = df2[c] + prev[c] + (back if c == "robot_time_s" else 0)
-            df2["attempts"] = prev["attempts"] + 1
+            _carry_over(df2, df.loc[again], cfg.vap_return_time)
             for c in df.columns:
                 df.loc[again, c] = df2[c].values
         return df
+
+
+def _carry_over(df2: pd.DataFrame, prev: pd.DataFrame, back: float) -> None:
+    """Fold the earlier attempts' rows ``prev`` into the retry's rows ``df2`` (in place):
+    counts and robot time add up (plus ``back``, the return to the VAP), extents keep
+    their largest value, attempts count on."""
+    for c in RETRY_CARRIED_COLUMNS:
+        df2[c] = df2[c] + prev[c] + (back if c == "robot_time_s" else 0)
+    for c in RETRY_MAX_COLUMNS:
+        df2[c] = np.maximum(df2[c], prev[c])
+    df2["attempts"] = prev["attempts"] + 1
 
 
 def _pad(tree, size: int):
@@ -245,9 +261,11 @@ def outcome_frame(table, params, ap, gs, seed, point) -> pd.DataFrame:
         "scenario": np.array(SCENARIO_NAMES)[table.scenario[inst]], "success": success,
         "failure": [P.Failure(int(f)).name.lower() for f in failure],
         "interventions_confirm": a.n_confirm, "interventions_manual_id": a.n_manual_id,
-        "interventions_assist": g.n_assist, "interventions_abort": g.n_abort,
+        "interventions_assist": g.n_assist, "interventions_abort": g.n_abort + a.n_collision_abort,
         "search_steps": a.search_steps, "approach_steps": a.approach_steps, "needed_search": a.needed_search,
-        "search_found": a.needed_search & (a.failure != int(P.Failure.TARGET_NOT_FOUND)),
+        "search_found": a.search_found,
+        "search_roll_max_deg": np.degrees(a.search_roll_max), "search_yaw_max_deg": np.degrees(a.search_yaw_max),
+        "collision_stops": a.n_collision_stop,
         "wrong_target": wrong,
     }
     for s, side in enumerate("lr"):
@@ -261,10 +279,13 @@ def outcome_frame(table, params, ap, gs, seed, point) -> pd.DataFrame:
         "within_z": a.n_within[:, 2], "angle_off_5deg": a.n_angle_bad, "in_view": a.n_in_view,
         "id_fail_below_8in": a.id_fail_near, "id_fail_above_8in": a.id_fail_far,
         "collided": a.collided | g.collided,
+        # Paper §6, §7: the episode's failed housing lamps (of both housings) and knocked-loose masks.
+        "lamps_failed": (p.lamps < 0.5).sum(axis=(1, 2)).astype(np.int32),
+        "masks_misaligned": (p.mask_misaligned & table.has_rec[inst]).sum(axis=1).astype(np.int32),
     })
     # Every sampled parameter, flattened.
     for name in ("groove_offset", "target_offset", "fab_bias", "robot_bias", "vap_error", "cam_mount",
-                 "axis_tilt"):
+                 "axis_tilt", "mask_shift"):
         v = getattr(p, name).reshape(len(inst), -1)
         for j in range(v.shape[1]):
             cols[f"p_{name}_{j}"] = v[:, j]

@@ -4,7 +4,10 @@ Each tick the robot moves to the commanded pose (with its positioning error),
 both cameras take an image, and the controller updates its target estimates,
 calls the operator or the target search when needed, applies the alignment
 calculations and commands the next incremental step. The approach is exact
-kinematics: nothing is touched, so nothing is integrated.
+kinematics: nothing is integrated. Contact with a pre-installed strut is decided
+geometrically at each pose the robot reaches and stops the robot
+(``collision_approach``; ``collision_recovery`` says whether the operator aborts
+to the VAP and re-initiates, paper §6).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from asal_batch.guidance.alignment import alignment
 from asal_batch.guidance.collision import collides
 from asal_batch.guidance.failure import Failure
 from asal_batch.guidance.frames import CAM_POS, CAM_ROT, IN, aim, camera_true, pitch_up, robot_true_pose, rotvec
-from asal_batch.guidance.search import search_pose, search_status, search_step
+from asal_batch.guidance.search import search_angles, search_pose, search_status, search_step
 from asal_batch.sensing import camera as cam_model
 
 #: Approach ticks available (VAP, incremental steps, images at E, search).
@@ -40,6 +43,10 @@ class ApproachState(NamedTuple):
     wrong: jnp.ndarray  # (2,) estimate came from the far-side target
     search_side: jnp.ndarray  # side being searched for
     search_k: jnp.ndarray
+    search_p0: jnp.ndarray  # (3,) tool position of the search base (where the search began)
+    search_r0: jnp.ndarray  # (3, 3) its orientation without the aiming pitch
+    search_roll_max: jnp.ndarray  # largest |roll| of a commanded search pose from its base [rad]
+    search_yaw_max: jnp.ndarray  # largest |yaw| of a commanded search pose from its base [rad]
     failure: jnp.ndarray
     tick: jnp.ndarray
     approach_steps: jnp.ndarray
@@ -48,6 +55,7 @@ class ApproachState(NamedTuple):
     n_manual_id: jnp.ndarray
     robot_time: jnp.ndarray
     needed_search: jnp.ndarray
+    search_found: jnp.ndarray  # a search ended with its target found
     n_images: jnp.ndarray
     n_within: jnp.ndarray  # (3,) estimates within +/-0.25 in per tool axis
     n_angle_bad: jnp.ndarray  # angle estimates more than 5 deg off
@@ -55,6 +63,8 @@ class ApproachState(NamedTuple):
     id_fail_far: jnp.ndarray  # ... range >= 8 in
     n_in_view: jnp.ndarray
     collided: jnp.ndarray
+    n_collision_stop: jnp.ndarray  # a collision stopped the approach or search (0 or 1)
+    n_collision_abort: jnp.ndarray  # ... and the operator aborted to the VAP (an intervention)
 
 
 class ApproachConsts(NamedTuple):
@@ -111,9 +121,12 @@ def approach_init(cfg, row) -> ApproachState:
     return ApproachState(
         p_cmd=p_vap, r_base=r_base0, range_m=jnp.asarray(vap_range, jnp.float32), mode=z,
         est=jnp.zeros((2, 3)), have=jnp.zeros(2, bool), wrong=jnp.zeros(2, bool), search_side=z, search_k=z,
-        failure=z, tick=z, approach_steps=z, search_steps=z, n_confirm=z, n_manual_id=z, robot_time=f0,
-        needed_search=jnp.zeros((), bool), n_images=z, n_within=jnp.zeros(3, jnp.int32), n_angle_bad=z,
-        id_fail_near=z, id_fail_far=z, n_in_view=z, collided=jnp.zeros((), bool))
+        search_p0=p_vap, search_r0=r_base0, search_roll_max=f0, search_yaw_max=f0, failure=z, tick=z,
+        approach_steps=z, search_steps=z, n_confirm=z, n_manual_id=z, robot_time=f0,
+        needed_search=jnp.zeros((), bool), search_found=jnp.zeros((), bool), n_images=z,
+        n_within=jnp.zeros(3, jnp.int32), n_angle_bad=z,
+        id_fail_near=z, id_fail_far=z, n_in_view=z, collided=jnp.zeros((), bool), n_collision_stop=z,
+        n_collision_abort=z)
 
 
 def approach_keys(params):
@@ -162,7 +175,7 @@ def _image_side(cfg, nparams, intr, params, row, key, p_true, r_true, side, inte
     # observation the identification chose from (same image, same noise).
     obs = noise_model.observe_candidates(nparams, key, cpos, crot, cands, intensity, intr, fab_bias=fab,
                                          shadow_scale=params.shadow_scale, fab_shape=shape, dot_offsets=dots,
-                                         mask_shift=mask)
+                                         mask_shift=mask, lamps=params.lamps[side])
     sel = noise_model.choose_target(obs, cands, pattern_ok, p_true)
     own = jax.tree.map(lambda x: x[0], obs)
     return sel, own
@@ -214,19 +227,56 @@ def _estimator_statistics(st: ApproachState, owns, look) -> ApproachState:
 def _next_pose(cfg, consts: ApproachConsts, st: ApproachState, advance, start_search, search_move, r_goal,
                centre, centre_one):
     """The next commanded pose: an incremental step toward the aligned goal, the
-    start of a search, or the next search step. Returns ``(p_cmd, r_base, range_m)``."""
+    start of a search, or the next search step.
+
+    Returns:
+        ``(p_cmd, r_base, range_m, search_p0, search_r0)``: the commanded pose and
+        the search base (set when a search starts, kept while it runs).
+    """
     r_next = jnp.maximum(consts.e_range, st.range_m - consts.step)
     p_adv = centre - r_next * r_goal[:, 0] - consts.depth * r_goal[:, 2]
-    p_search, rs = search_pose(cfg, st, consts.n_search)
     # The search starts with the located end over its target: centre from that one target.
-    search_base_p = centre_one - st.range_m * st.r_base[:, 0] - consts.depth * st.r_base[:, 2]
+    # That pose is the search base; every search step is a rotation of it (paper §7).
+    base_p = centre_one - st.range_m * st.r_base[:, 0] - consts.depth * st.r_base[:, 2]
+    search_p0 = jnp.where(start_search, base_p, st.search_p0)
+    search_r0 = jnp.where(start_search, st.r_base, st.search_r0)
+    p_search, rs = search_pose(cfg, st.search_side, st.search_k, search_p0, search_r0, consts.n_search)
     p_cmd = jnp.where(advance, p_adv, st.p_cmd)
     r_base = jnp.where(advance, r_goal, st.r_base)
     range_m = jnp.where(advance, r_next, st.range_m)
-    p_cmd = jnp.where(start_search, search_base_p, p_cmd)
+    p_cmd = jnp.where(start_search, base_p, p_cmd)
     p_cmd = jnp.where(search_move, p_search, p_cmd)
     r_base = jnp.where(search_move, rs, r_base)
-    return p_cmd, r_base, range_m
+    return p_cmd, r_base, range_m, search_p0, search_r0
+
+
+def _search_extent(st: ApproachState, search_move, r_base, search_r0):
+    """The largest roll and yaw of a commanded search pose from its search base,
+    read back from the commanded orientation (outcome columns).
+
+    Returns:
+        ``(roll_max, yaw_max)`` [rad].
+    """
+    roll, yaw = search_angles(search_r0, r_base)
+    roll_max = jnp.where(search_move, jnp.maximum(st.search_roll_max, jnp.abs(roll)), st.search_roll_max)
+    yaw_max = jnp.where(search_move, jnp.maximum(st.search_yaw_max, jnp.abs(yaw)), st.search_yaw_max)
+    return roll_max, yaw_max
+
+
+def _collision_stop(cfg, row, active, p_true, r_true):
+    """Whether the end-effector or a camera housing touches a pre-installed strut at
+    this image's pose, and what follows.
+
+    Contact stops the robot: the approach ends with ``collision_approach``. With
+    ``collision_recovery = "operator"`` the operator suspends the system and
+    aborts the current operation (paper §6), an intervention; the runner then
+    re-initiates vision guidance from the VAP as after any abort.
+
+    Returns:
+        ``(hit, operator_abort)``.
+    """
+    hit = collides(p_true, r_true, row.obstacles, row.obstacle_ok) & active
+    return hit, hit & cfg.collision_operator
 
 
 def tick_decide(cfg, consts: ApproachConsts, params, row, st: ApproachState, pose: TickPose, sels, owns):
@@ -234,7 +284,8 @@ def tick_decide(cfg, consts: ApproachConsts, params, row, st: ApproachState, pos
 
     Reads only what the sensors report (``sels``: identification and the pose
     estimate of the chosen target; the truth in ``owns`` feeds the statistics
-    columns, the operator's overlay and the collision bookkeeping).
+    columns and the operator's overlay; the true pose decides a collision, which
+    the robot's stop reports).
 
     Returns:
         The next :class:`ApproachState`.
@@ -243,6 +294,8 @@ def tick_decide(cfg, consts: ApproachConsts, params, row, st: ApproachState, pos
     r_cmd, p_true, r_true, at_vap, _, _, k_op = pose
     active = st.mode <= 1
     searching = st.mode == 1
+    # Contact on arrival at this pose stops the robot before anything else is decided.
+    hit, op_abort = _collision_stop(cfg, row, active, p_true, r_true)
     look = row.has_rec & active & jnp.where(searching, jnp.arange(2) == st.search_side, True)
     found = sels.found & look
     est, have, wrong = _estimates(st, r_cmd, sels, found, offset_gt)
@@ -252,43 +305,49 @@ def tick_decide(cfg, consts: ApproachConsts, params, row, st: ApproachState, pos
     # Operator (paper §6, §7): confirmation at the VAP, overlay when nothing is identified.
     confirm, caught, have = O.confirm_at_vap(cfg, params, at_vap, two, n_have, have, wrong)
     at_e = active & ~searching & (st.range_m <= e_range + 1e-6)
-    manual_est = O.overlay_estimates(owns, k_op, st.p_cmd, r_cmd, offset_gt)
+    manual_est = O.overlay_estimates(cfg, consts.intr, owns, k_op, st.p_cmd, r_cmd, offset_gt)
     est, have, wrong, placed, n_have, fail_nf = O.manual_identification(
         row, owns, active, searching, at_e, found, caught, n_have, manual_est, est, have, wrong)
     # Search for a missing second target (paper §7), alignment (§4).
     start_search, missing, search_done, search_out = search_status(st, active, searching, two, have, n_have,
                                                                    n_search)
     r_goal, centre, centre_one = alignment(est, have, st.r_base)
-    # Moves.
+    # Moves (none after a collision stop).
     reached = active & ~searching & (st.range_m <= e_range + 1e-6) & (n_have == n_expected) & ~fail_nf
-    reached = reached | (active & ~searching & ~two & (st.range_m <= e_range + 1e-6) & (n_have >= 1))
-    advance = active & ~reached & ~fail_nf & ~start_search & ~searching
-    advance = advance | search_done
-    search_move = searching & ~search_done
-    p_cmd, r_base, range_m = _next_pose(cfg, consts, st, advance, start_search, search_move, r_goal, centre,
-                                        centre_one)
-    mode = st.mode
-    mode = jnp.where(start_search, 1, mode)
+    reached = (reached | (active & ~searching & ~two & (st.range_m <= e_range + 1e-6) & (n_have >= 1))) & ~hit
+    start_search = start_search & ~hit
+    advance = (active & ~reached & ~fail_nf & ~start_search & ~searching) | search_done
+    advance = advance & ~hit
+    search_move = searching & ~search_done & ~search_out & ~hit
+    p_cmd, r_base, range_m, search_p0, search_r0 = _next_pose(cfg, consts, st, advance, start_search, search_move,
+                                                              r_goal, centre, centre_one)
+    roll_max, yaw_max = _search_extent(st, search_move, r_base, search_r0)
+    mode = jnp.where(start_search, 1, st.mode)
     mode = jnp.where(search_done, 0, mode)
     mode = jnp.where(reached, 2, mode)
-    mode = jnp.where(fail_nf | search_out, 3, mode)
-    failure = jnp.where(fail_nf | search_out, int(Failure.TARGET_NOT_FOUND), st.failure)
+    failed = (fail_nf | search_out) & ~hit
+    mode = jnp.where(failed | hit, 3, mode)
+    failure = jnp.where(failed, int(Failure.TARGET_NOT_FOUND), st.failure)
+    failure = jnp.where(hit, int(Failure.COLLISION_APPROACH), failure)
     moved = advance | start_search | search_move
     dist = jnp.linalg.norm(p_cmd - st.p_cmd)
-    hit = collides(p_true, r_true, row.obstacles, row.obstacle_ok) & active
+    n_op = confirm.astype(jnp.int32) + jnp.any(placed).astype(jnp.int32) + op_abort.astype(jnp.int32)
     robot_time = st.robot_time + jnp.where(active, image_time, 0.0) + jnp.where(moved, dist / cfg.speed, 0.0) \
-        + cfg.operator_time * (confirm.astype(jnp.float32) + jnp.any(placed).astype(jnp.float32))
+        + O.intervention_time(cfg, jax.random.fold_in(k_op, 7), n_op)
     return st._replace(
         p_cmd=p_cmd, r_base=r_base, range_m=range_m, mode=mode, est=est, have=have, wrong=wrong,
         search_side=jnp.where(start_search, missing, st.search_side),
         search_k=jnp.where(searching, st.search_k + 1, jnp.where(start_search, 0, st.search_k)),
+        search_p0=search_p0, search_r0=search_r0, search_roll_max=roll_max, search_yaw_max=yaw_max,
         failure=failure, tick=st.tick + 1,
         approach_steps=st.approach_steps + advance.astype(jnp.int32),
         search_steps=st.search_steps + search_move.astype(jnp.int32),
         n_confirm=st.n_confirm + confirm.astype(jnp.int32),
         n_manual_id=st.n_manual_id + jnp.sum(placed).astype(jnp.int32),
         robot_time=robot_time, needed_search=st.needed_search | start_search,
-        collided=st.collided | hit)
+        search_found=st.search_found | (search_done & ~hit),
+        collided=st.collided | hit, n_collision_stop=st.n_collision_stop + hit.astype(jnp.int32),
+        n_collision_abort=st.n_collision_abort + op_abort.astype(jnp.int32))
 
 
 def approach(cfg, nparams, row, params):

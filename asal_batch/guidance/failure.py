@@ -22,6 +22,7 @@ class Failure(enum.IntEnum):
     COLLISION = 7
     ABORTED_BY_OPERATOR = 8
     STEP_LIMIT = 9
+    COLLISION_APPROACH = 10
 
 
 FAILURE_MESSAGES = {
@@ -32,7 +33,9 @@ FAILURE_MESSAGES = {
     Failure.CAPTURE_MISS_Y: "receptacle outside the Y (vee-groove) capture zone when the fingers closed",
     Failure.CAPTURE_MISS_Z: "receptacle outside the Z capture zone when the fingers closed",
     Failure.JOINT_MISALIGNMENT: "strut and receptacle axes beyond the 2 deg joint mating tolerance",
-    Failure.COLLISION: "end-effector struck a pre-installed strut",
+    Failure.COLLISION: "end-effector struck a pre-installed strut during the grasp",
     Failure.ABORTED_BY_OPERATOR: "operator aborted the installation",
     Failure.STEP_LIMIT: "procedure did not finish within its step limit",
+    Failure.COLLISION_APPROACH: ("end-effector or a camera housing touched a pre-installed strut during the "
+                                 "approach or the search, which stopped the robot (not recovered)"),
 }

@@ -58,14 +58,40 @@ _AIM_R = np.linspace(*C.AIM_TABLE_RANGE_IN, 200) * IN
 _AIM_P = np.array([aim_pitch(r / IN) for r in _AIM_R])
 
 
+def robot_field(params, p):
+    """The smooth part of the arm's absolute positioning error at a commanded position.
+
+    A stationary random field over the workspace with a Gaussian covariance,
+    ``sigma^2 exp(-d^2 / (2 L^2))`` per axis, as a sum of random Fourier features
+    drawn per episode (``episode.sample_episode``): wave vectors ``w ~ N(0, I / L^2)``,
+    phases uniform, amplitudes ``N(0, sigma^2)``. Its value has standard deviation
+    ``robot_field_sigma`` per axis anywhere; two positions ``d`` apart differ by
+    ``sigma sqrt(2 (1 - exp(-d^2 / 2 L^2)))`` per axis, about ``sigma d / L`` for
+    ``d << L``. This is the part of the arm's inaccuracy that relative vision
+    guidance does not remove: the blind grasp moves from pose E carry it.
+
+    Args:
+        params: Episode parameters (``robot_field_freq``, ``_phase``, ``_amp``).
+        p: Commanded position(s) in the install frame, (..., 3) [m].
+
+    Returns:
+        The position error, (..., 3) [m].
+    """
+    n = params.robot_field_phase.shape[-1]
+    c = jnp.cos(jnp.asarray(p) @ params.robot_field_freq.T + params.robot_field_phase)
+    return jnp.sqrt(2.0 / n) * c @ params.robot_field_amp
+
+
 def robot_true_pose(params, p_cmd, r_cmd, key, move_sigma):
     """Where the robot really puts the tool for a commanded pose.
 
     The absolute positioning error is a rigid error of the robot's frame (bias per
-    episode) plus fresh repeatability noise each move.
+    episode), plus the error field that varies smoothly over the workspace
+    (:func:`robot_field`), plus fresh repeatability noise each move.
     """
     rb = rotvec(params.robot_bias[3:])
-    p = rb @ p_cmd + params.robot_bias[:3] + move_sigma * jax.random.normal(key, (3,))
+    p = rb @ p_cmd + params.robot_bias[:3] + robot_field(params, p_cmd) \
+        + move_sigma * jax.random.normal(key, (3,))
     return p, rb @ r_cmd
 
 

@@ -224,8 +224,8 @@ def grasp_after_move(cfg, params, plan, row, gs: GraspState, sense, key):
     closing = jnp.array([(act == CLOSE_L) | (act == CLOSE_BOTH), (act == CLOSE_R) | (act == CLOSE_BOTH)])
     closing = closing & row.has_rec & ~gs.captured
     absent = closing & ~beam
-    assist_ok, assisted = O.manual_assist(cfg, params, gs.slot, absent)
-    capture, missed, abort, miss_axis = S.verify_capture(cfg, rel, closing, absent, assist_ok, assisted)
+    assist_ok, assisted, residual = O.manual_assist(cfg, params, gs.slot, absent, key)
+    capture, missed, abort, miss_axis = S.verify_capture(cfg, rel, closing, absent, assist_ok, assisted, residual)
     capture_err = jnp.where(closing[:, None], rel, gs.capture_err)
     relieve, roll_offset = _roll_relief(cfg, gs, act, row, sense["torque"])
     captured = gs.captured | capture
@@ -234,7 +234,8 @@ def grasp_after_move(cfg, params, plan, row, gs: GraspState, sense, key):
     failure, mis = S.grasp_failure(cfg, gs.failure, row, sense, missed, miss_axis, abort, all_captured, last)
     done = gs.done | last | (failure != 0)
     step_time = jnp.where(gs.done, 0.0, sense["move_time"] + cfg.finger_time * jnp.any(closing)
-                          + cfg.relieve_time * relieve + cfg.operator_time * jnp.any(absent))
+                          + cfg.relieve_time * relieve
+                          + O.intervention_time(cfg, jax.random.fold_in(key, 6), jnp.any(absent)))
     return gs._replace(
         slot=gs.slot + 1, roll_offset=roll_offset, captured=captured, done=done, failure=failure,
         capture_err=capture_err, n_assist=gs.n_assist + jnp.sum(assisted), n_abort=gs.n_abort + abort,

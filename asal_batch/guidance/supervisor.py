@@ -31,7 +31,7 @@ def crossfire(rel):
         (jnp.abs(rel[:, 1]) <= C.CROSSFIRE_REACH_Y_IN * IN)
 
 
-def verify_capture(cfg, rel, closing, absent, assist_ok, assisted):
+def verify_capture(cfg, rel, closing, absent, assist_ok, assisted, residual):
     """What closing finger pairs do: capture inside the capture zone, or miss.
 
     Args:
@@ -41,6 +41,7 @@ def verify_capture(cfg, rel, closing, absent, assist_ok, assisted):
         absent: (2,) of those, the ones whose cross-fire sensor reads nothing.
         assist_ok: The operator's repositioning of this slot succeeds.
         assisted: (2,) finger pairs the operator put onto their receptacles.
+        residual: (2, 3) the error those pairs are left with [m] (operator.manual_assist).
 
     Returns:
         ``(capture, missed, abort, miss_axis)``: the captures, the misses, the
@@ -48,7 +49,7 @@ def verify_capture(cfg, rel, closing, absent, assist_ok, assisted):
         (0 X, 1 Y, 2 Z) a miss was furthest outside.
     """
     margins = jnp.array([cfg.capture_margin_x_in, cfg.capture_margin_y_in, cfg.capture_margin_z_in]) * IN
-    rel_eff = jnp.where(assisted[:, None], 0.0, rel)
+    rel_eff = jnp.where(assisted[:, None], residual, rel)
     inside = jnp.all(jnp.abs(rel_eff) <= margins, axis=-1)
     capture = closing & ~(absent & ~assist_ok) & inside
     missed = closing & ~(absent & ~assist_ok) & ~inside

@@ -9,7 +9,7 @@ of this package defines them. Its modules, each of one concern:
 * :mod:`~asal_batch.sensing.camera`: the pinhole camera (frames, projection);
 * :mod:`~asal_batch.sensing.params`: :class:`NoiseModelParams`;
 * :mod:`~asal_batch.sensing.target`: the dot pattern and the angle convention;
-* :mod:`~asal_batch.sensing.exposure`: lighting, lit and bled, the bloom law;
+* :mod:`~asal_batch.sensing.exposure`: lighting (and failed lamps), lit and bled, the bloom law;
 * :mod:`~asal_batch.sensing.fabrication`: fabrication errors, fit acceptance;
 * :mod:`~asal_batch.sensing.target_level`: the target-level position model;
 * :mod:`~asal_batch.sensing.planar_pose`: the pipeline's IPPE solver in JAX;
@@ -51,6 +51,8 @@ from asal_batch.sensing.exposure import (
     PAIR_REACH_RADII,
     Exposures,
     variable_intensity,
+    lamp_loss,
+    housing_share,
     log_exposure,
     reference_radiance,
     dot_log_exposures,
@@ -152,6 +154,8 @@ __all__ = [
     "select_target",
     "target_angles",
     "float_tiny",
+    "housing_share",
+    "lamp_loss",
     "variable_intensity",
     "vector_to_camera",
     "visibility",

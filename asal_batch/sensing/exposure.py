@@ -12,6 +12,19 @@ bleeding sets in as the range closes and is nearly certain at 5.75 in;
 :func:`variable_intensity` (the paper's fix) keeps ``E`` near 1. How the
 bleeding thresholds move with the pattern's image size follows the bloom's
 reach (:func:`bloom_threshold_factor`).
+
+A failed lamp (paper §6: identification failed "only when the illumination
+system on the end-effector failed") removes its share of the housing's light:
+every exposure function takes ``lamps``, the output of each of the housing's
+``LIGHTS_PER_HOUSING`` lamps (1 working, 0 failed; None: all working). With
+``exposure_model`` = 1 each lamp's own spotlight drops out of the dot's
+radiance (the room light stays); the target-level exposure of
+``exposure_model`` = 0 has no lamp geometry (the ring of 0.6 in radius is small
+against the 5.75-12 in ranges), so there the intensity is scaled by the share
+of the light that still shines (:func:`housing_share`). Both are written so
+that with every lamp working the result is bit-identical to the model without
+lamps (``tests/test_lamps_masks.py`` checks it for the default and the
+calibrated parameters).
 """
 
 from __future__ import annotations
@@ -92,6 +105,40 @@ class Exposures(NamedTuple):
 # ---------------------------------------------------------------------------
 # Exposure
 # ---------------------------------------------------------------------------
+def lamp_loss(lamps, dtype=jnp.float32):
+    """Share of each lamp's light that is lost: ``1 - lamps`` (0 where it works).
+
+    Args:
+        lamps: Output of each housing lamp (..., ``LIGHTS_PER_HOUSING``), 1 working,
+            0 failed; None: all working.
+        dtype: Float dtype of the result.
+
+    Returns:
+        The lost share per lamp, same shape, or None for ``lamps`` None.
+    """
+    if lamps is None:
+        return None
+    return 1.0 - jnp.asarray(lamps, dtype)
+
+
+def housing_share(lamps, dtype=jnp.float32):
+    """Share of the housing's light that still shines: ``1 - mean(1 - lamps)`` (1 if None).
+
+    Written through the lost share so that with every lamp working the factor is
+    exactly 1 (the exposures are then bit-identical to those without lamps).
+
+    Args:
+        lamps: Output of each housing lamp (..., ``LIGHTS_PER_HOUSING``); None: all working.
+        dtype: Float dtype of the result.
+
+    Returns:
+        The share, shape (...), or the Python float 1.0 for ``lamps`` None.
+    """
+    if lamps is None:
+        return 1.0
+    return 1.0 - jnp.mean(lamp_loss(lamps, dtype), axis=-1)
+
+
 def variable_intensity(range_m, r_ref: float = LIGHT_REF_RANGE):
     """The paper's variable-intensity schedule: dim the lights as the range closes.
 
@@ -112,18 +159,23 @@ def variable_intensity(range_m, r_ref: float = LIGHT_REF_RANGE):
     return jnp.minimum((r / r_ref) ** 2, 1.0)
 
 
-def log_exposure(params: NoiseModelParams, p_cam, intensity):
+def log_exposure(params: NoiseModelParams, p_cam, intensity, lamps=None):
     """Natural log of the exposure of a target image.
 
-    ``E = intensity * (r_ref / r)^2 * cos(theta_off)^n_beam`` with ``r`` the
-    camera-to-target distance and ``theta_off`` the angle of the target off the
-    optical axis (the lights point along it). Computed in log space so that a
-    target behind the camera gives a very negative, finite value.
+    ``E = intensity * share * (r_ref / r)^2 * cos(theta_off)^n_beam`` with
+    ``r`` the camera-to-target distance, ``theta_off`` the angle of the target
+    off the optical axis (the lights point along it) and ``share`` the housing's
+    light that still shines (:func:`housing_share`: a failed lamp takes its
+    fifth; the lamps are taken at the optical centre). Computed in log space so
+    that a target behind the camera, or a dark housing, gives a very negative,
+    finite value.
 
     Args:
         params: Model parameters.
         p_cam: Target centre in the camera frame (..., 3) [m].
         intensity: Relative light intensity (1.0 = fixed level suiting 12 in).
+        lamps: Output of each housing lamp (``LIGHTS_PER_HOUSING``,), 1 working,
+            0 failed; None: all working.
 
     Returns:
         log(E), shape (...).
@@ -132,14 +184,17 @@ def log_exposure(params: NoiseModelParams, p_cam, intensity):
     tiny = float_tiny(p)
     r = jnp.maximum(jnp.linalg.norm(p, axis=-1), tiny)
     cos_off = jnp.maximum(p[..., 2] / r, tiny)
+    light = jnp.asarray(intensity, p.dtype)
+    if lamps is not None:
+        light = light * housing_share(lamps, p.dtype)
     return (
-        jnp.log(jnp.maximum(jnp.asarray(intensity, p.dtype), tiny))
+        jnp.log(jnp.maximum(light, tiny))
         + 2.0 * jnp.log(LIGHT_REF_RANGE / r)
         + params.beam_exponent * jnp.log(cos_off)
     )
 
 
-def _dot_radiance(q, n_t, intensity):
+def _dot_radiance(q, n_t, intensity, lamps=None):
     """Diffuse radiance of a white dot lit by the housing and the room (arbitrary units).
 
     The lighting of the render (:mod:`asal_batch.vision.scene`): each housing lamp a
@@ -152,16 +207,22 @@ def _dot_radiance(q, n_t, intensity):
         q: Dot centre(s) in the camera frame (..., 3) [m].
         n_t: Target normal towards the camera (..., 3).
         intensity: Relative housing light intensity.
+        lamps: Output of each housing lamp (``LIGHTS_PER_HOUSING``,); None: all working.
 
     Returns:
         Radiance, shape (...).
     """
-    lamps = jnp.asarray(HOUSING_LIGHTS_CAM, q.dtype)
-    d = q[..., None, :] - lamps  # lamp -> dot, (..., lamps, 3)
+    ring = jnp.asarray(HOUSING_LIGHTS_CAM, q.dtype)
+    d = q[..., None, :] - ring  # lamp -> dot, (..., lamps, 3)
     dist = jnp.maximum(jnp.linalg.norm(d, axis=-1), float_tiny(q))
     cos_spot = d[..., 2] / dist
     spot = jnp.where(cos_spot > math.cos(math.radians(C.LIGHT_CUTOFF_DEG)),
                      jnp.maximum(cos_spot, 0.0) ** C.LIGHT_EXPONENT, 0.0)
+    if lamps is not None:
+        # Each lamp's beam times its output (a failed lamp's is 0). Applied to the beam
+        # factor: scaling the finished products instead let XLA reorder the sum, and the
+        # all-working model was then no longer bit-identical to the one without lamps.
+        spot = spot * jnp.asarray(lamps, q.dtype)
     a0, a1, a2 = C.LIGHT_ATTENUATION
     att = 1.0 / (a0 + a1 * dist + a2 * dist * dist)
     lambert = jnp.maximum(-jnp.sum(d * n_t[..., None, :], axis=-1) / dist, 0.0)
@@ -182,7 +243,7 @@ def reference_radiance(dtype=jnp.float32):
     return _dot_radiance(jnp.array([0.0, 0.0, LIGHT_REF_RANGE], dtype), jnp.array([0.0, 0.0, -1.0], dtype), 1.0)
 
 
-def dot_log_exposures(centre_c, u_c, v_c, intensity):
+def dot_log_exposures(centre_c, u_c, v_c, intensity, lamps=None):
     """log exposure of each dot under the housing and room lights (``exposure_model`` = 1).
 
     Normalised so that a target facing the camera on its axis at the VAP
@@ -193,6 +254,8 @@ def dot_log_exposures(centre_c, u_c, v_c, intensity):
         u_c: Target u axis in the camera frame (3,).
         v_c: Target v axis in the camera frame (3,).
         intensity: Relative housing light intensity.
+        lamps: Output of each housing lamp (``LIGHTS_PER_HOUSING``,), 1 working,
+            0 failed; None: all working (the reference stays all working).
 
     Returns:
         ``(log_e_dots, log_e_centre)``: (n_dots,) and ().
@@ -204,12 +267,13 @@ def dot_log_exposures(centre_c, u_c, v_c, intensity):
     q = pattern_points(centre_c, u_c, v_c, jnp.asarray(DOT_UV, dtype))
     ref = reference_radiance(dtype)
     tiny = float_tiny(centre_c)
-    log_dots = jnp.log(jnp.maximum(_dot_radiance(q, jnp.broadcast_to(n_t, q.shape), intensity), tiny) / ref)
-    log_centre = jnp.log(jnp.maximum(_dot_radiance(centre_c, n_t, intensity), tiny) / ref)
+    log_dots = jnp.log(jnp.maximum(_dot_radiance(q, jnp.broadcast_to(n_t, q.shape), intensity, lamps), tiny)
+                       / ref)
+    log_centre = jnp.log(jnp.maximum(_dot_radiance(centre_c, n_t, intensity, lamps), tiny) / ref)
     return log_dots, log_centre
 
 
-def exposure_terms(params: NoiseModelParams, centre_c, u_c, v_c, intensity):
+def exposure_terms(params: NoiseModelParams, centre_c, u_c, v_c, intensity, lamps=None):
     """The exposures the lighting terms use (see ``NoiseModelParams.exposure_model``).
 
     Args:
@@ -218,6 +282,9 @@ def exposure_terms(params: NoiseModelParams, centre_c, u_c, v_c, intensity):
         u_c: Target u axis in the camera frame (3,).
         v_c: Target v axis in the camera frame (3,).
         intensity: Relative housing light intensity.
+        lamps: Output of each housing lamp (``LIGHTS_PER_HOUSING``,), 1 working,
+            0 failed; None: all working. A failed lamp removes its spotlight
+            (``exposure_model`` = 1) or its share of the intensity (0).
 
     Returns:
         :class:`Exposures` (log exposures): of the target (centroid noise),
@@ -225,10 +292,10 @@ def exposure_terms(params: NoiseModelParams, centre_c, u_c, v_c, intensity):
         (bleeding) and of its brightest dot (saturated-dot terms). With
         ``exposure_model`` = 0 all four are :func:`log_exposure` of the centre.
     """
-    simple = log_exposure(params, centre_c, intensity)
+    simple = log_exposure(params, centre_c, intensity, lamps)
 
     def housing(_):
-        log_dots, log_centre = dot_log_exposures(centre_c, u_c, v_c, intensity)
+        log_dots, log_centre = dot_log_exposures(centre_c, u_c, v_c, intensity, lamps)
         bleed = jnp.minimum(log_dots[BLEED_PAIR[0]], log_dots[BLEED_PAIR[1]])
         return Exposures(log_centre, jnp.min(log_dots), bleed, jnp.max(log_dots))
 

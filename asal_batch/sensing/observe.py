@@ -8,8 +8,9 @@ distribution whose shape follows the paper and a camera's physics:
 * Field of view (§3, §8): the whole dot pattern must project inside the image,
   with a margin, and face the camera within a maximum viewing angle
   (:func:`visibility`).
-* Lighting (§7): under-lit targets are missed, over-lit ones bleed
-  (:mod:`asal_batch.sensing.exposure`).
+* Lighting (§6, §7): under-lit targets are missed, over-lit ones bleed
+  (:mod:`asal_batch.sensing.exposure`); a failed lamp of the housing takes
+  its light away (``lamps``).
 * Translation (§3): very good, within +/-0.25 in on all axes at the VAP. The
   estimate is truth + fabrication bias (§3, §7: dot-location errors, a shifted
   mask) + shadow bias (§3: off-axis lighting shifts the dot centroids) + noise
@@ -170,13 +171,13 @@ def _target_in_camera(target: TargetView, cam_pos, cam_rot) -> TargetView:
     )
 
 
-def _lighting(params: NoiseModelParams, k_lit, k_bleed, tc: TargetView, intensity, f_px, dtype):
-    """Exposures of the image and the draws of lit and bled.
+def _lighting(params: NoiseModelParams, k_lit, k_bleed, tc: TargetView, intensity, f_px, dtype, lamps=None):
+    """Exposures of the image (with the housing's working lamps) and the draws of lit and bled.
 
     Returns:
         ``(expo, p_lit, p_bleed, lit, bled)``; ``expo`` the :class:`~asal_batch.sensing.exposure.Exposures`.
     """
-    expo = exposure_terms(params, tc.centre, tc.u, tc.v, intensity)
+    expo = exposure_terms(params, tc.centre, tc.u, tc.v, intensity, lamps)
     # With the default exponent the size term is 0 * finite: a threshold independent of the image scale.
     p_lit, p_bleed = detection_probabilities(params, expo.lit, log_image_scale(tc.centre, f_px), expo.bleed,
                                              expo.peak)
@@ -241,7 +242,8 @@ def _target_level_estimate(params: NoiseModelParams, key, k_pix, k_outlier, tw: 
 
 
 def observe(params: NoiseModelParams, key, cam_pos, cam_rot, target: TargetView, intensity, intr: CameraIntrinsics,
-            fab_bias=None, shadow_scale=1.0, fab_shape=None, dot_offsets=None, mask_shift=None) -> ImageObservation:
+            fab_bias=None, shadow_scale=1.0, fab_shape=None, dot_offsets=None, mask_shift=None,
+            lamps=None) -> ImageObservation:
     """Simulate the pose estimator on one image of one target.
 
     Args:
@@ -272,6 +274,12 @@ def observe(params: NoiseModelParams, key, cam_pos, cam_rot, target: TargetView,
             not used.
         mask_shift: Mask shift of this target (2,) in (u, v) [m], for the
             dot-level model; None: none.
+        lamps: Output of each lamp of the camera's housing
+            (``LIGHTS_PER_HOUSING``,), 1 working, 0 failed (paper §6: the
+            illumination system can fail); None: all working. A failed lamp
+            removes its light from the exposure
+            (:func:`~asal_batch.sensing.exposure.exposure_terms`), so a dark
+            housing leaves the target under-lit and unidentified.
 
     Returns:
         The :class:`ImageObservation`.
@@ -284,7 +292,7 @@ def observe(params: NoiseModelParams, key, cam_pos, cam_rot, target: TargetView,
 
     tc = _target_in_camera(tw, cam_pos, cam_rot)
     in_view, cos_view = visibility(params, tc.centre, tc.u, tc.v, tc.normal, intr)
-    expo, p_lit, p_bleed, lit, bled = _lighting(params, k_lit, k_bleed, tc, intensity, intr.f_px, dtype)
+    expo, p_lit, p_bleed, lit, bled = _lighting(params, k_lit, k_bleed, tc, intensity, intr.f_px, dtype, lamps)
     detected_optics = in_view & lit & ~bled
     shadow_w = _shadow_bias(params, cam_pos, tw, shadow_scale, dtype)
     position, position_sigma, fit_ok = _target_level_estimate(
@@ -327,6 +335,7 @@ def select_target(
     fab_shape=None,
     dot_offsets=None,
     mask_shift=None,
+    lamps=None,
 ) -> Selection:
     """Target identification among candidate targets in one image (paper §7).
 
@@ -357,18 +366,19 @@ def select_target(
         dot_offsets: Per-candidate dot placement errors (K, n_dots, 2) [m]
             for the dot-level model; None: perfect targets.
         mask_shift: Per-candidate mask shifts (K, 2) [m]; None: none.
+        lamps: Output of each lamp of the camera's housing (``LIGHTS_PER_HOUSING``,); None: all working.
 
     Returns:
         The :class:`Selection`.
     """
     obs = observe_candidates(params, key, cam_pos, cam_rot, candidates, intensity, intr, fab_bias, shadow_scale,
-                             fab_shape, dot_offsets, mask_shift)
+                             fab_shape, dot_offsets, mask_shift, lamps)
     return choose_target(obs, candidates, pattern_ok, ee_midpoint)
 
 
 def observe_candidates(params: NoiseModelParams, key, cam_pos, cam_rot, candidates: TargetView, intensity,
                        intr: CameraIntrinsics, fab_bias=None, shadow_scale=1.0, fab_shape=None, dot_offsets=None,
-                       mask_shift=None) -> ImageObservation:
+                       mask_shift=None, lamps=None) -> ImageObservation:
     """:func:`observe` of every candidate target of one image (the first half of :func:`select_target`).
 
     Args:
@@ -384,6 +394,8 @@ def observe_candidates(params: NoiseModelParams, key, cam_pos, cam_rot, candidat
         fab_shape: Per-candidate fabrication shape terms (K, 3); None leaves them out.
         dot_offsets: Per-candidate dot placement errors (K, n_dots, 2) [m]; None: perfect.
         mask_shift: Per-candidate mask shifts (K, 2) [m]; None: none.
+        lamps: Output of each lamp of the camera's housing (``LIGHTS_PER_HOUSING``,), the same for
+            every candidate of the image; None: all working.
 
     Returns:
         The :class:`ImageObservation` of each candidate (leading axis K).
@@ -397,7 +409,7 @@ def observe_candidates(params: NoiseModelParams, key, cam_pos, cam_rot, candidat
 
     def one(k, cand, fab_k, shape_k, dots_k, mask_k):
         return observe(params, k, cam_pos, cam_rot, cand, intensity, intr, fab_k, shadow_scale, shape_k,
-                       dots_k, mask_k)
+                       dots_k, mask_k, lamps)
 
     if fab_shape is None:
         obs = jax.vmap(lambda k, c, f, d, m: one(k, c, f, None, d, m))(k_cands, candidates, fab, dots, mask)

@@ -18,7 +18,7 @@ import reprlib
 import typing
 from typing import Any, Iterable
 
-from asal_batch.episode import EpisodeConfig
+from asal_batch.episode import REMOVED_CONFIG_KEYS, EpisodeConfig
 
 
 class StudyError(ValueError):
@@ -103,7 +103,13 @@ def to_float(value: Any) -> float | None:
 
 
 def suggest(key: str, allowed: Iterable[str]) -> str:
-    """``"did you mean 'episodes'?"`` for the closest allowed key, or ``""``."""
+    """``"did you mean 'episodes'?"`` for the closest allowed key, or ``""``.
+
+    A removed ``[config]`` key gets what replaced it
+    (:data:`asal_batch.episode.REMOVED_CONFIG_KEYS`) instead of a near spelling.
+    """
+    if key in REMOVED_CONFIG_KEYS:
+        return REMOVED_CONFIG_KEYS[key]
     close = difflib.get_close_matches(key, list(allowed), n=1, cutoff=0.6)
     return f"did you mean {close[0]!r}?" if close else ""
 

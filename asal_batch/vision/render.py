@@ -447,15 +447,33 @@ def displace_target(model, data, dot_ids, mask_id: int, geom_pos0: np.ndarray, u
         model.geom_pos[mask_id] = geom_pos0[mask_id] + (shift[0] * u + shift[1] * v) @ r_body
 
 
-def scale_lights(model, base, intensity: float, ids=None) -> None:
+def scale_lights(model, base, intensity, ids=None) -> None:
     """Set lights to ``intensity`` times their built colours (the housing's relative intensity, paper §7).
 
     Args:
         model: Compiled model.
         base: ``(diffuse, specular, ambient)`` copies of the model's light arrays as built.
-        intensity: Relative intensity (1.0 = as built).
+        intensity: Relative intensity (1.0 = as built): one for all the lights set,
+            or one per id of ``ids`` (a failed lamp at 0, paper §6).
         ids: Light ids to set; None: all.
     """
     sel = slice(None) if ids is None else np.asarray(list(ids), int)
+    scale = np.asarray(intensity, float)
+    scale = scale if scale.ndim == 0 else scale.reshape(-1, 1)
     for arr, b in zip((model.light_diffuse, model.light_specular, model.light_ambient), base):
-        arr[sel] = b[sel] * intensity
+        arr[sel] = b[sel] * scale
+
+
+def lamp_intensities(intensity: float, lamps=None) -> np.ndarray:
+    """Per-lamp intensities of both housings: the image's intensity times each lamp's output.
+
+    Args:
+        intensity: The housing's relative intensity of the image.
+        lamps: (2, LIGHTS_PER_HOUSING) lamp outputs (1 working, 0 failed, paper §6),
+            ``light_{side}{k}`` order; None: all working.
+
+    Returns:
+        (2 * LIGHTS_PER_HOUSING,) intensities, left housing first, for :func:`scale_lights`.
+    """
+    on = np.ones((2, C.LIGHTS_PER_HOUSING)) if lamps is None else np.asarray(lamps, float)
+    return (float(intensity) * on).reshape(-1)

@@ -19,7 +19,8 @@ One approach tick, for each camera:
    applied to the camera instead, as the opposite displacement: rendering depends
    only on the camera-target relative pose, and this keeps one compiled model per
    install. The target's fabrication errors move its dot geoms in the target plane.
-3. The housing lights are set to the image's intensity; the frame is rendered as
+3. The housing lights are set to the image's intensity, the episode's failed lamps
+   (paper §6) dark; the frame is rendered as
    radiance (bracketed when it saturates, :func:`asal_batch.vision.render.render_radiance`),
    exposed through the CCD model with noise seeded from (seed, point, episode,
    attempt, tick, camera), and processed by the pipeline with the database
@@ -62,6 +63,7 @@ from asal_batch.vision.render import (
     bracketed_radiance,
     displace_target,
     housing_lights,
+    lamp_intensities,
     offscreen_renderer,
     picture_option,
     scale_lights,
@@ -250,14 +252,16 @@ class ImageRecord:
         self.attempt = 0
 
 
-def _place_cameras(vs: VisionScene, tp, cams, own_true: np.ndarray) -> None:
+def _place_cameras(vs: VisionScene, tp, cams, own_true: np.ndarray, lamps=None) -> None:
     """Pose the scene for one image pair: the end-effector (and its lights) at the
-    true tool pose, the lights at the image's intensity, and each world camera at
-    its true pose less the target's structural offset (the opposite displacement)."""
+    true tool pose, the lights at the image's intensity (a failed lamp dark, paper
+    §6), and each world camera at its true pose less the target's structural offset
+    (the opposite displacement)."""
     m, d = vs.model, vs.data
     d.mocap_pos[0] = np.asarray(tp.p_true)
     d.mocap_quat[0] = mat_to_quat(np.asarray(tp.r_true))
-    scale_lights(m, vs.light_base, float(tp.intensity), [lid for ids in vs.light_ids for lid in ids])
+    scale_lights(m, vs.light_base, lamp_intensities(float(tp.intensity), lamps),
+                 [lid for ids in vs.light_ids for lid in ids])
     cam_pos, cam_rot = (np.asarray(x, float) for x in cams)
     for s in range(2):
         delta = own_true[s] - vs.scene_centre[s] if vs.own_dots[s] is not None else np.zeros(3)
@@ -321,11 +325,12 @@ def _controller_input(out: dict):
 
 
 def _sense(vs: VisionScene, cfg, row, st, tp, cams, own_true, rng, width, height,
-           records=None):
-    """Render both cameras, run the pipeline, and pack the result as the controller's input."""
+           records=None, lamps=None):
+    """Render both cameras, run the pipeline, and pack the result as the controller's input
+    (``lamps``: the episode's lamp outputs, (2, LIGHTS_PER_HOUSING); None: all working)."""
     lens = vs.scene.lens
     own_true = np.asarray(own_true, float)
-    _place_cameras(vs, tp, cams, own_true)
+    _place_cameras(vs, tp, cams, own_true, lamps)
     frames = _render(vs, width, height)
     cam_pos, cam_rot = (np.asarray(x, float) for x in cams)
     p_cmd, r_cmd = np.asarray(st.p_cmd, float), np.asarray(tp.r_cmd, float)
@@ -390,7 +395,7 @@ def vision_approach(runner, cfg, params_one, seed_words, shadows=False, width=C.
         tp, cams, own = fns["pose"](table, knobs, params_one, st, keys[t])
         rng = np.random.default_rng([*map(int, seed_words), t])
         sels, owns = _sense(vs, cfg, row, st, tp, cams, own, rng, width, height,
-                            records)
+                            records, np.asarray(params_one.lamps))
         if decide_with == "noise":
             sels, owns = fns["noise"](table, knobs, runner.noise_params, params_one, tp)
         st = fns["decide"](table, knobs, runner.noise_params, params_one, st, tp, sels, owns)
