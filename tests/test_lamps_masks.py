@@ -284,3 +284,28 @@ def test_failed_lamps_call_the_operator(truss_runs):
     # at pose E had more failed lamps than the others.
     had = lamps.interventions_manual_id > 0
     assert lamps.lamps_failed[had].mean() > lamps.lamps_failed[~had].mean() + 1.0
+
+
+def test_variable_lights_are_set_for_the_cameras_distance_to_the_targets(runner):
+    """Paper §7: the lights dim as the end-effector closes in, so that the targets
+    are lit as at 12 in down to 5.75 in. The lamps ride with the cameras, so the
+    exposure goes as intensity / (camera-to-target distance)^2, and the model's
+    reference (intensity 1.0 at ``LIGHT_REF_RANGE``, 12 in) is exposure 1. Set for
+    that distance (6.6 in at pose E) the schedule gives pose E exposure 1; set for
+    the tool's range (5.75 in) it gave 0.76 (tolerance 2 %)."""
+    from asal_batch import sensing
+    from asal_batch.guidance import procedure as P
+    from asal_batch.guidance.approach import lighting_range
+
+    knobs = EpisodeConfig().knobs()
+    rng = C.POSE_E_RANGE_IN
+    for install in (0, 40, 80):
+        row = jax.tree.map(lambda x: x[install], runner.table)
+        st = P.approach_init(knobs, row)
+        p = st.p_cmd + (C.VAP_RANGE_IN - rng) * C.INCH * st.r_base[:, 0]
+        r_cmd = st.r_base @ P.pitch_up(P.aim(rng * C.INCH))
+        cams = p + jnp.asarray(P.CAM_POS) @ r_cmd.T
+        d = np.linalg.norm(np.asarray(row.target[:, 0] - cams), axis=-1)[np.asarray(row.has_rec)]
+        light = float(sensing.variable_intensity(lighting_range(row, p, r_cmd)))
+        exposure = light * (sensing.LIGHT_REF_RANGE / d) ** 2
+        np.testing.assert_allclose(exposure, 1.0, atol=0.02, err_msg=f"install {install}")

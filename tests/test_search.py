@@ -50,7 +50,7 @@ def test_search_step_schedule_is_the_papers_order(limits):
 def _fake_sensor(knobs, consts, params, row, st, key):
     """One image pair in which the left target (side 0) is identified exactly and the
     right one (side 1) is never in view."""
-    pose = P.tick_pose(knobs, params, st, key)
+    pose = P.tick_pose(knobs, params, row, st, key)
     sels, owns = P.noise_sense(knobs, consts, params, row, pose)
     owns = owns._replace(in_view=jnp.array([True, False]), detected=jnp.array([True, False]))
     obs = sels.obs._replace(position=owns.true_position, detected=jnp.array([True, False]))
@@ -133,7 +133,7 @@ def test_collision_stops_the_approach(runner, recovery):
     st = P.approach_init(knobs, row)
     key = P.approach_keys(params)[0]
     with jax.disable_jit():
-        pose = P.tick_pose(knobs, params, st, key)
+        pose = P.tick_pose(knobs, params, row, st, key)
         sels, owns = P.noise_sense(knobs, consts, params, row, pose)
         clear = P.tick_decide(knobs, consts, params, row, st, pose, sels, owns)
         blocked = _blocked_row(row, pose)

@@ -139,7 +139,25 @@ def approach_active(st: ApproachState):
     return st.mode <= 1
 
 
-def tick_pose(cfg, params, st: ApproachState, key) -> TickPose:
+def lighting_range(row, p_cmd, r_cmd):
+    """The camera-to-target range the variable lights are set for at a commanded pose [m].
+
+    Paper §7: "as the end-effector moves closer to the insertion position, the
+    light intensity is reduced". The lamps ride with the cameras, so the schedule
+    is set for the nominal distance from each camera (commanded pose, nominal
+    mount) to its nominal target (the truss design), averaged over the targets
+    the install has. The tool's range is not that distance: the cameras sit
+    above and behind the tool frame, 6.6 in from the targets at pose E (5.75 in),
+    and a schedule set for the tool's range left the targets at pose E at about
+    0.75 of the exposure the VAP gives them.
+    """
+    cams = p_cmd + jnp.asarray(CAM_POS) @ r_cmd.T
+    d = jnp.linalg.norm(row.target[:, 0] - cams, axis=-1)
+    w = row.has_rec.astype(d.dtype)
+    return jnp.sum(w * d) / jnp.maximum(jnp.sum(w), 1.0)
+
+
+def tick_pose(cfg, params, row, st: ApproachState, key) -> TickPose:
     """The commanded pose of this tick, where the robot really puts the tool, the lights."""
     k_move, k_img, k_op = jax.random.split(key, 3)
     r_cmd = st.r_base @ pitch_up(aim(st.range_m))
@@ -148,7 +166,7 @@ def tick_pose(cfg, params, st: ApproachState, key) -> TickPose:
     at_vap = st.tick == 0
     p_true = p_true + jnp.where(at_vap, params.vap_error[:3], 0.0)
     r_true = jnp.where(at_vap, rotvec(params.vap_error[3:]) @ r_true, r_true)
-    intensity = jnp.where(cfg.variable_lighting, noise_model.variable_intensity(st.range_m),
+    intensity = jnp.where(cfg.variable_lighting, noise_model.variable_intensity(lighting_range(row, st.p_cmd, r_cmd)),
                           cfg.fixed_intensity) * params.intensity_scale
     return TickPose(r_cmd=r_cmd, p_true=p_true, r_true=r_true, at_vap=at_vap, intensity=intensity,
                     k_img=k_img, k_op=k_op)
@@ -364,7 +382,7 @@ def approach(cfg, nparams, row, params):
     consts = approach_consts(cfg, nparams, row)
 
     def tick(st: ApproachState, key):
-        pose = tick_pose(cfg, params, st, key)
+        pose = tick_pose(cfg, params, row, st, key)
         sels, owns = noise_sense(cfg, consts, params, row, pose)
         return tick_decide(cfg, consts, params, row, st, pose, sels, owns), None
 

@@ -93,7 +93,7 @@ def _fns():
 
     def pose(table, knobs, params, st, key):
         row = jax.tree.map(lambda x: x[params.install], table)
-        tp = P.tick_pose(knobs, params, st, key)
+        tp = P.tick_pose(knobs, params, row, st, key)
         keys = jax.random.split(tp.k_img, 2)
         # The structure's jitter at this image, drawn as the noise sensor draws it.
         vib = jax.vmap(lambda k: knobs.vibration_sigma * jax.random.normal(jax.random.fold_in(k, 3), (3,)))(keys)
