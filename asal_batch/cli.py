@@ -232,6 +232,37 @@ def _resume_command(args: argparse.Namespace) -> str:
     return f"{PROG} run {args.study} --resume"
 
 
+# -- capture-zone --------------------------------------------------------------------------
+
+def _add_capture_zone_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("study", metavar="STUDY.toml", nargs="?", default=None,
+                   help="study file whose [config] geometry keys to use (default: the paper's hardware)")
+    p.add_argument("--backend", metavar="mjx|mujoco", default="mujoco",
+                   help="physics backend: mujoco (C engine, default) or mjx (batched JAX)")
+    p.add_argument("--out", metavar="DIR", default="results/capture_zone",
+                   help="output directory for capture_zone.csv and capture_zone.png "
+                        "(default results/capture_zone)")
+
+
+def _run_capture_zone(args: argparse.Namespace) -> int:
+    if args.backend not in ("mjx", "mujoco"):
+        raise ValueError(f"--backend {args.backend!r}: expected mjx or mujoco")
+    # Imported here: the capture model loads MuJoCo (and, for mjx, JAX), which
+    # --help and the other subcommands do not need.
+    from asal_batch.plants.capture import capture_zone, geometry_from_study, plot_capture_zone
+
+    g = geometry_from_study(args.study)
+    zone, sweep = capture_zone(g, backend=args.backend)
+    os.makedirs(args.out, exist_ok=True)
+    csv_path = os.path.join(args.out, "capture_zone.csv")
+    zone.to_csv(csv_path, index=False)
+    png_path = plot_capture_zone(sweep, zone, os.path.join(args.out, "capture_zone.png"))
+    print(f"capture zone ({args.backend}): half-width per tool axis and sign [in], beside the paper's (§3)")
+    print(zone.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    print(f"wrote {csv_path}, {png_path}")
+    return 0
+
+
 # -- replay, validate, report ------------------------------------------------------------------
 # Their modules load on first use, so that ``--help`` and the other commands do not
 # import JAX, MuJoCo or matplotlib.
@@ -262,6 +293,11 @@ SUBCOMMANDS: dict[str, Subcommand] = {
         help="run a study file: episodes of the listed installs, outcome table and summary",
         add_arguments=_add_run_arguments,
         run=_run_run,
+    ),
+    "capture-zone": Subcommand(
+        help="measure the receptacle capture zone of the contact physics along each tool axis",
+        add_arguments=_add_capture_zone_arguments,
+        run=_run_capture_zone,
     ),
     "report": Subcommand(
         help="analyse a results directory: tables, figures, paper comparison, sensitivity indices",

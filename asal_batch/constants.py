@@ -412,3 +412,26 @@ MASK_MISALIGN_SPREAD = 0.5
 #: Probability that a laminated target's mask is misaligned in an episode. choice:
 #: 0.05, "occasional" (paper §7): about one install in ten with two targets has one.
 MASK_MISALIGN_PROB = 0.05
+
+# ---------------------------------------------------------------------------
+# Receptacle capture by contact physics (paper §3, fig. 9; asal_batch.plants.capture)
+# ---------------------------------------------------------------------------
+#: Leg of the 45 deg chamfers on each finger prong's tip [in]. choice: the paper's
+#: +/-0.3 in gain (``FINGER_CHAMFER_IN``) is the chamfer plus the arc of the round
+#: groove base that a tip can still slide on before friction holds it,
+#: r (1 - sin(atan mu)) = 0.21 in at mu = 0.5; a 0.1 in chamfer makes up the rest,
+#: and the contact physics then measures +/-0.55 X and +/-0.725 Z against the
+#: paper's 0.55 and 0.8 (C engine, ``asal-batch capture-zone``; MJX 0.55 and 0.75).
+CAPTURE_CHAMFER_LEG_IN = 0.1
+#: Coulomb friction between finger and receptacle. choice: 0.5, dry anodised
+#: aluminium on steel; with it the tips slide on the groove's circular cross
+#: section (paper §3) until the contact normal is within 27 deg of the closing force.
+CAPTURE_FINGER_FRICTION = 0.5
+#: Translational stiffness of the receptacle's mount along each tool axis [N/m].
+#: choice: 1e4, between the frame model's cantilevered receptacles (about 1e3 N/m
+#: at the groove, hinge stiffness / arm^2) and its supported nodes (1e5-1e6 N/m),
+#: in series with the wrist's compliance that lets a stiff node be pushed at all.
+CAPTURE_MOUNT_STIFFNESS = 1.0e4
+#: Closing force limit of each finger [N]. choice: 300 N, enough to push a 1e4 N/m
+#: mount the 0.3 in a chamfer asks through a 45 deg face at mu = 0.5.
+CAPTURE_FINGER_FORCE = 300.0
