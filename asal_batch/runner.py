@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from asal_batch import constants as C
+from asal_batch.compile_cache import enable_compile_cache
 from asal_batch.episode import SCENARIO_NAMES, EpisodeConfig, EpisodeParams, build_install_table, sample_batch
 from asal_batch.guidance import procedure as P
 from asal_batch.plants import batch_model as bm
@@ -44,6 +45,8 @@ def batch_functions() -> dict:
         ``{"sample": ..., "approach": ..., "grasp_mjx": ...}``, jitted callables
         (their ``_cache_size()`` counts the compiles).
     """
+    # Before the first compile: a later process with the same shapes loads them from disk.
+    enable_compile_cache()
 
     def approach_batch(table, knobs, nparams, params):
         def one(p):
