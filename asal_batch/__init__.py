@@ -9,22 +9,4 @@ import sys as _sys
 if _sys.platform.startswith("linux") and not _os.environ.get("DISPLAY"):
     _os.environ.setdefault("MUJOCO_GL", "egl")
 
-
-def _usable_cores() -> int:
-    try:
-        return len(_os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return _os.cpu_count() or 1
-
-
-# One XLA CPU device keeps about 1.5 cores busy; the runner splits each batch
-# across all local devices, so on a CPU there is one host device per usable core.
-# XLA reads the flag when JAX first starts, so it is set here, before any JAX
-# import, and only when the user set no XLA_FLAGS of their own (or set
-# ASAL_BATCH_HOST_DEVICES to choose the count; 1 keeps one device).
-if "jax" not in _sys.modules and not _os.environ.get("XLA_FLAGS"):
-    _n = _os.environ.get("ASAL_BATCH_HOST_DEVICES") or str(_usable_cores())
-    if _n.isdigit() and int(_n) > 1:
-        _os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={int(_n)}"
-
 __version__ = "0.1.0"

@@ -22,7 +22,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pandas as pd
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from asal_batch import constants as C
 from asal_batch.compile_cache import enable_compile_cache
@@ -122,28 +121,15 @@ RETRY_MAX_COLUMNS = ("search_roll_max_deg", "search_yaw_max_deg")
 class Runner:
     """Runs episodes of one assembly plan (the install table is built once)."""
 
-    def __init__(self, plan, noise_params: NoiseModelParams | None = None, devices: int | None = None):
+    def __init__(self, plan, noise_params: NoiseModelParams | None = None):
         """Args:
             plan: The resolved :class:`~asal_batch.truss.script.AssemblyPlan`.
             noise_params: Camera-model parameters (defaults, or a calibrated file).
-            devices: Split each batch across this many local devices (None: all;
-                1: one device). The outcome is the same for any count.
         """
         self.plan = plan
         self.table_np = build_install_table(plan)
         self.table = jax.tree.map(jnp.asarray, self.table_np)
         self.noise_params = noise_params or NoiseModelParams()
-        # Each batch is split across every local device (host devices on a CPU, see
-        # asal_batch/__init__.py; the GPUs on a GPU machine) along its episodes.
-        self.devices = jax.local_devices() if devices is None else jax.local_devices()[:devices]
-        self._sharding = (NamedSharding(Mesh(np.array(self.devices), ("episodes",)), PartitionSpec("episodes"))
-                          if len(self.devices) > 1 else None)
-
-    def shard(self, tree):
-        """Place a batch (leading axis: episodes) across the runner's devices; as is on one."""
-        if self._sharding is None:
-            return tree
-        return jax.device_put(tree, self._sharding)
 
     def sample(self, cfg: EpisodeConfig, installs: np.ndarray, episodes: np.ndarray, seed: int,
                point: int = 0) -> EpisodeParams:
@@ -186,15 +172,10 @@ class Runner:
         knobs = cfg.knobs()
         installs = np.asarray(installs, np.int32)
         episodes = np.asarray(episodes, np.int32)
-        n_batch = len(installs)
-        if self._sharding is not None:
-            # A split batch needs a multiple of the device count: pad with the last episode.
-            size = len(self.devices) * -(-n_batch // len(self.devices))
-            installs, episodes = _pad(installs, size), _pad(episodes, size)
-        params = self.shard(fns["sample"](self.table, knobs, seed, point, installs, episodes))
+        params = fns["sample"](self.table, knobs, seed, point, installs, episodes)
         fields = bm.episode_fields(self.table_np, installs, np.asarray(params.groove_offset),
                                    np.asarray(params.ee_roll_stiffness))
-        jfields = self.shard({k: jnp.asarray(v) for k, v in fields.items()})
+        jfields = {k: jnp.asarray(v) for k, v in fields.items()}
 
         def attempt(p, k=0, sel=None):
             f, jf = fields, jfields
@@ -243,7 +224,7 @@ class Runner:
             _carry_over(df2, df.loc[again], cfg.vap_return_time)
             for c in df.columns:
                 df.loc[again, c] = df2[c].values
-        return df.iloc[:n_batch]
+        return df
 
 
 def _carry_over(df2: pd.DataFrame, prev: pd.DataFrame, back: float) -> None:
