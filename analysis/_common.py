@@ -112,6 +112,7 @@ def outcome_row(g: pd.DataFrame) -> dict:
         "episodes": n, "successes": k, "success": k / n, "ci_low": lo, "ci_high": hi,
         "failures": ", ".join(f"{name} {count}" for name, count in fails.items()) or "-",
         "interventions": float(sum(g[f"interventions_{kind}"].mean() for kind in INTERVENTIONS)),
+        **{kind: float(g[f"interventions_{kind}"].mean()) for kind in INTERVENTIONS},
         "robot_time_mean_s": float(g["robot_time_s"].mean()),
         "robot_time_p95_s": float(g["robot_time_s"].quantile(0.95)),
     }
@@ -139,6 +140,14 @@ def point_table(df: pd.DataFrame, points: list[dict], by: list[str] | None = Non
         order = {s: i for i, s in enumerate(SCENARIO_ORDER)}
         table = table.sort_values(["point", "scenario"], key=lambda c: c.map(order) if c.name == "scenario" else c)
     return table.reset_index(drop=True)
+
+
+def fill_factor(frame: pd.DataFrame, study, name: str) -> pd.DataFrame:
+    """Give ``frame`` the column ``name`` from the study's ``[config]`` when the study
+    did not sweep it (every row then has the configured value); returns ``frame``."""
+    if name not in frame:
+        frame[name] = getattr(study.config, name)
+    return frame
 
 
 def print_table(table: pd.DataFrame, columns: list[str], title: str) -> None:

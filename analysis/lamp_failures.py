@@ -29,21 +29,14 @@ PROB = "lamp_failure_prob"
 INSTALLS_PER_TRUSS = 102  # paper §1.2, §2: the 102-strut truss
 
 
-def kinds(df: pd.DataFrame) -> list[str]:
-    """The intervention kinds of the table (``interventions_<kind>`` columns)."""
-    return [c[len("interventions_"):] for c in df.columns if c.startswith("interventions_")]
-
-
 def workload_table(df: pd.DataFrame, by: str) -> pd.DataFrame:
     """Per group of ``by``: episodes, success, lamps failed, interventions by kind, failures by cause."""
     rows = []
     causes = sorted(set(df.loc[~df.success, "failure"]))
     for key, g in df.groupby(by, sort=True):
         row = {by: key, **{k: v for k, v in C.outcome_row(g).items()
-                           if k in ("episodes", "success", "ci_low", "ci_high")}}
+                           if k in ("episodes", "success", "ci_low", "ci_high", *C.INTERVENTIONS)}}
         row["lamps_failed"] = float(g.lamps_failed.mean())
-        for kind in kinds(df):
-            row[kind] = float(g[f"interventions_{kind}"].mean())
         row["manual_id_per_truss"] = INSTALLS_PER_TRUSS * row["manual_id"]
         for cause in causes:
             row[f"fail_{cause}_per_1000"] = 1000.0 * float((g.failure == cause).mean())
@@ -60,7 +53,7 @@ def main(argv=None) -> int:
     C.require_factors(points, {PROB}, "lamp_failures.py")
     table = workload_table(df, PROB)
     fails = [c for c in table.columns if c.startswith("fail_")]
-    C.print_table(table, [PROB, "episodes", "success", "ci_low", "ci_high", "lamps_failed", *kinds(df),
+    C.print_table(table, [PROB, "episodes", "success", "ci_low", "ci_high", "lamps_failed", *C.INTERVENTIONS,
                           "manual_id_per_truss", "needed_search", *fails, "robot_time_mean_s"],
                   "lamp failures: one row per point (interventions per episode by kind; failures per 1,000 "
                   "episodes by cause; needed_search: share of episodes)")
@@ -69,13 +62,13 @@ def main(argv=None) -> int:
     print(f"manual identifications per episode: {base:.4f} at {PROB} = {table[PROB].min():g}, "
           f"{top:.4f} at {table[PROB].max():g} ({top / base if base > 0 else np.inf:.0f}x)\n")
     by_lamps = workload_table(df, "lamps_failed")
-    C.print_table(by_lamps, ["lamps_failed", "episodes", "success", *kinds(df), *[
+    C.print_table(by_lamps, ["lamps_failed", "episodes", "success", *C.INTERVENTIONS, *[
         c for c in by_lamps.columns if c.startswith("fail_")]],
         "per number of failed lamps in the episode (both housings, 10 lamps; all points pooled)")
 
     x = C.axis_values(table, PROB)
     fig, (ax_i, ax_f) = C.figure(ncols=2)
-    for kind, style in zip(kinds(df), ("-o", "-s", "-^", "-v", "-D", "-x", "-+")):
+    for kind, style in zip(C.INTERVENTIONS, ("-o", "-s", "-^", "-v", "-D", "-x", "-+")):
         y = table[kind].to_numpy(float)
         if np.any(y > 0):
             ax_i.plot(x, np.where(y > 0, y, np.nan), style, label=kind.replace("_", " "))

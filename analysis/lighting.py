@@ -26,14 +26,8 @@ def main(argv=None) -> int:
     args = C.parse_args(__doc__.splitlines()[0], argv)
     df, study, points = C.load(args.results)
     C.require_factors(points, {MODE}, "lighting.py")
-    if LEVEL not in df:
-        df[LEVEL] = study.config.fixed_intensity
-    table = C.point_table(df, points)
-    if LEVEL not in table:
-        table[LEVEL] = study.config.fixed_intensity
+    table = C.fill_factor(C.point_table(C.fill_factor(df, study, LEVEL), points), study, LEVEL)
     per_point = df.groupby("point")
-    for kind in C.INTERVENTIONS:
-        table[kind] = table.point.map(per_point[f"interventions_{kind}"].mean())
     images = per_point["images"].sum()
     table["id_fail_near_per_image"] = table.point.map(per_point["id_fail_below_8in"].sum() / images)
     table["id_fail_far_per_image"] = table.point.map(per_point["id_fail_above_8in"].sum() / images)

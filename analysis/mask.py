@@ -51,11 +51,7 @@ def main(argv=None) -> int:
     args = C.parse_args(__doc__.splitlines()[0], argv)
     df, study, points = C.load(args.results)
     C.require_factors(points, {MASK}, "mask.py")
-    if PROB not in df:
-        df[PROB] = study.config.mask_misalign_prob
-    table = C.point_table(df, points)
-    if PROB not in table:
-        table[PROB] = study.config.mask_misalign_prob
+    table = C.fill_factor(C.point_table(C.fill_factor(df, study, PROB), points), study, PROB)
     table["misaligned_per_episode"] = table.point.map(df.groupby("point").masks_misaligned.mean())
     C.print_table(table, ["point", MASK, PROB, "episodes", "success", "ci_low", "ci_high", "misaligned_per_episode",
                           "failures", "interventions", *(f"capture_err_{a}_p95_in" for a in C.AXES)],

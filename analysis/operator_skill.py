@@ -39,8 +39,6 @@ def grouped(df: pd.DataFrame, by: list[str]) -> pd.DataFrame:
     for key, g in df.groupby(by, sort=True):
         key = key if isinstance(key, tuple) else (key,)
         row = {**dict(zip(by, key)), **C.outcome_row(g)}
-        for kind in INTERVENTIONS:
-            row[kind] = float(g[f"interventions_{kind}"].mean())
         row["attempts"] = float(g["attempts"].mean())
         rows.append(row)
     return pd.DataFrame(rows)
