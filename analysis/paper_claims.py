@@ -1,7 +1,7 @@
 """Reproduce the paper-claim figures of the batch simulator (paper §3, §7, §8).
 
 Runs every install of the truss under the paper baseline, under fixed lighting and
-with the Y capture margin shrunk and grown, and prints for each: success, failure
+with the receptacle's vee groove (the Y capture zone) narrowed and widened, and prints for each: success, failure
 causes, estimator statistics (share of translation estimates within +/-0.25 in,
 angle estimates more than 5 deg off), the target search, identification failures
 by range, operator interventions and robot time.
@@ -22,7 +22,7 @@ from asal_batch.truss.script import load_plan
 CASES = {
     "baseline": {},
     "fixed lighting": {"lighting": "fixed"},
-    **{f"Y margin {m} in": {"capture_margin_y_in": m} for m in K.PAPER_CLAIMS_Y_MARGINS_IN},
+    **{f"vee groove {w} in": {"vee_groove_width_in": w} for w in K.PAPER_CLAIMS_VEE_GROOVES_IN},
     "tracking approach": {"approach": "tracking"},
 }
 

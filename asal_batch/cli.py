@@ -249,9 +249,13 @@ def _run_capture_zone(args: argparse.Namespace) -> int:
         raise ValueError(f"--backend {args.backend!r}: expected mjx or mujoco")
     # Imported here: the capture model loads MuJoCo (and, for mjx, JAX), which
     # --help and the other subcommands do not need.
-    from asal_batch.plants.capture import capture_zone, geometry_from_study, plot_capture_zone
+    from asal_batch.episode import EpisodeConfig
+    from asal_batch.plants.capture import capture_zone, plot_capture_zone
+    from asal_batch.study.config import load_study
 
-    g = geometry_from_study(args.study)
+    # The study's [config] is validated as `run` would (same messages); defaults without a file.
+    cfg = load_study(args.study).config if args.study else EpisodeConfig()
+    g = cfg.capture_geometry()
     zone, sweep = capture_zone(g, backend=args.backend)
     os.makedirs(args.out, exist_ok=True)
     csv_path = os.path.join(args.out, "capture_zone.csv")

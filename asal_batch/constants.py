@@ -85,7 +85,9 @@ FINGER_STROKE_IN = (FINGER_TIP_CLEARANCE_IN - RECEPTACLE_GROOVE_DIAMETER_IN) / 2
 #: Capture margins before contact, per side [in] (paper §3, derived above).
 CAPTURE_MARGIN_X_CONTACT_IN = (FINGER_JAW_LENGTH_IN - RECEPTACLE_GROOVE_DIAMETER_IN) / 2.0
 CAPTURE_MARGIN_Z_CONTACT_IN = (FINGER_TIP_CLEARANCE_IN - RECEPTACLE_GROOVE_DIAMETER_IN) / 2.0
-#: Total capture margins, per side [in] (paper §3: +/-0.55 X, +/-0.25 Y, +/-0.8 Z).
+#: The paper's capture zone, per side [in] (§3: +/-0.55 X, +/-0.25 Y, +/-0.8 Z): what
+#: the simulator's contact physics is compared with and the scale of its capture
+#: margin (``asal_batch.plants.capture_table``); the physics, not these, decides a capture.
 CAPTURE_MARGIN_X_IN = CAPTURE_MARGIN_X_CONTACT_IN + FINGER_CHAMFER_IN
 CAPTURE_MARGIN_Y_IN = VEE_GROOVE_WIDTH_IN / 2.0
 CAPTURE_MARGIN_Z_IN = CAPTURE_MARGIN_Z_CONTACT_IN + FINGER_CHAMFER_IN
@@ -351,9 +353,10 @@ def fovy_deg(lens: str = DEFAULT_LENS) -> float:
     return 2.0 * math.degrees(math.atan(CCD_HEIGHT_MM / 2.0 / LENS_FOCAL_MM[lens]))
 
 
-#: Y capture margins [in] that ``analysis/paper_claims.py`` runs besides the paper's
-#: (+/-0.25 in, §3). choice: from a tenth of it, where capture fails, to twice it.
-PAPER_CLAIMS_Y_MARGINS_IN = (0.02, 0.05, 0.1, 0.25, 0.5)
+#: Vee groove widths [in] that ``analysis/paper_claims.py`` runs besides the paper's
+#: (0.5 in, a +/-0.25 in Y zone, §3). choice: from the narrowest the 0.2 in finger
+#: blade fits (a +/-0.11 in zone, where captures start to miss) to 1.4 times it.
+PAPER_CLAIMS_VEE_GROOVES_IN = (0.22, 0.3, 0.4, 0.5, 0.7)
 
 
 # ---------------------------------------------------------------------------
@@ -435,3 +438,6 @@ CAPTURE_MOUNT_STIFFNESS = 1.0e4
 #: Closing force limit of each finger [N]. choice: 300 N, enough to push a 1e4 N/m
 #: mount the 0.3 in a chamfer asks through a 45 deg face at mu = 0.5.
 CAPTURE_FINGER_FORCE = 300.0
+#: Largest chamfer leg a study may ask for [in]. choice: 0.4 in, the depth of the
+#: prong's straight inner wall (``asal_batch.plants.capture.PRONG_WALL_IN``) it is cut into.
+CAPTURE_CHAMFER_MAX_IN = 0.4

@@ -25,6 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from asal_batch import constants as C
+from asal_batch.plants.capture import CaptureGeometry
+from asal_batch.plants.capture_table import boundary_table
 from asal_batch.sensing import fabrication_terms
 from asal_batch.truss.deflection import pivot_compliance
 from asal_batch.truss.script import AssemblyPlan, Scenario
@@ -44,6 +46,12 @@ REMOVED_CONFIG_KEYS = {
                            "(with mask_misalign_prob, mask_misalign_in), or target_mask = \"rolled\" (the default, "
                            "never shifts) for 0",
 }
+_CAPTURE_GONE = ("{key} was removed: the capture zone is no longer typed in, the contact physics of the fingers "
+                 "and the receptacle decides it (paper §3). Set the hardware instead: finger_tip_clearance_in, "
+                 "receptacle_diameter_in, finger_chamfer_in, vee_groove_width_in, finger_friction; "
+                 "`asal-batch capture-zone STUDY.toml` measures the zone they give")
+REMOVED_CONFIG_KEYS.update({f"capture_margin_{a}_in": _CAPTURE_GONE.format(key=f"capture_margin_{a}_in")
+                            for a in "xyz"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,9 +101,12 @@ class EpisodeConfig:
     search_roll_limit_deg: float = C.SEARCH_ROLL_LIMIT_DEG  # paper §7
     search_yaw_step_deg: float = C.SEARCH_YAW_STEP_DEG  # paper §7
     search_yaw_limit_deg: float = C.SEARCH_YAW_LIMIT_DEG  # paper §7
-    capture_margin_x_in: float = C.CAPTURE_MARGIN_X_IN  # paper §3: +/-0.55 in
-    capture_margin_y_in: float = C.CAPTURE_MARGIN_Y_IN  # paper §3: +/-0.25 in
-    capture_margin_z_in: float = C.CAPTURE_MARGIN_Z_IN  # paper §3: +/-0.8 in
+    # --- receptacle capture: the hardware the contact physics closes on (paper §3, fig. 9) --
+    finger_tip_clearance_in: float = C.FINGER_TIP_CLEARANCE_IN  # paper §3: 1.75 in between open finger tips
+    receptacle_diameter_in: float = C.RECEPTACLE_GROOVE_DIAMETER_IN  # paper §3: 0.75 in at the vee groove
+    finger_chamfer_in: float = C.CAPTURE_CHAMFER_LEG_IN  # choice: gives the paper's +/-0.3 in (constants)
+    vee_groove_width_in: float = C.VEE_GROOVE_WIDTH_IN  # paper §3: 0.5 in, the +/-0.25 in Y capture
+    finger_friction: float = C.CAPTURE_FINGER_FRICTION  # choice: dry aluminium on steel (constants)
     joint_tolerance_deg: float = C.JOINT_MATING_TOLERANCE_DEG  # paper §4
     relieve_roll: bool = True  # paper §5.2: relieve roll loads with force-torque
     collision_recovery: str = "operator"  # paper §6: "operator" suspends, aborts to the VAP, re-initiates; "abort" fails
@@ -140,7 +151,15 @@ class EpisodeConfig:
         values["tracking"] = jnp.asarray(self.approach == "tracking")
         values["collision_operator"] = jnp.asarray(self.collision_recovery == "operator")
         values["f_px"] = jnp.asarray(C.focal_px(self.lens), jnp.float32)
+        # The capture zone of this geometry's contact physics (a table the MJX plant reads).
+        values["capture_radius"] = jnp.asarray(boundary_table(self.capture_geometry()))
         return Knobs(values)
+
+    def capture_geometry(self) -> CaptureGeometry:
+        """The finger pair and receptacle of this configuration, for the contact model."""
+        return CaptureGeometry(tip_clearance_in=self.finger_tip_clearance_in,
+                               groove_diameter_in=self.receptacle_diameter_in, chamfer_in=self.finger_chamfer_in,
+                               groove_width_in=self.vee_groove_width_in, finger_friction=self.finger_friction)
 
 
 @jax.tree_util.register_pytree_node_class
@@ -165,6 +184,26 @@ class Knobs:
         return cls(dict(zip(keys, leaves)))
 
 
+def _check_capture_geometry(cfg: EpisodeConfig) -> None:
+    """The finger pair must open around the receptacle and its seat hold the groove."""
+    d, tip = cfg.receptacle_diameter_in, cfg.finger_tip_clearance_in
+    if d >= tip:
+        raise ValueError(f"receptacle_diameter_in = {d!r} must be below finger_tip_clearance_in = {tip!r} "
+                         "(the open fingers pass around the receptacle)")
+    if d >= C.FINGER_JAW_LENGTH_IN:
+        raise ValueError(f"receptacle_diameter_in = {d!r} must be below the {C.FINGER_JAW_LENGTH_IN} in finger "
+                         "seat it is clamped in")
+    if d >= C.RECEPTACLE_OUTER_DIAMETER_IN:
+        raise ValueError(f"receptacle_diameter_in = {d!r} must be below the receptacle's "
+                         f"{C.RECEPTACLE_OUTER_DIAMETER_IN} in shoulders (it is the groove's diameter)")
+    if cfg.vee_groove_width_in <= C.FINGER_THICKNESS_IN:
+        raise ValueError(f"vee_groove_width_in = {cfg.vee_groove_width_in!r} must be wider than the "
+                         f"{C.FINGER_THICKNESS_IN} in finger blade it seats")
+    if cfg.finger_chamfer_in > C.CAPTURE_CHAMFER_MAX_IN:
+        raise ValueError(f"finger_chamfer_in = {cfg.finger_chamfer_in!r} must be at most "
+                         f"{C.CAPTURE_CHAMFER_MAX_IN} in (the prong it is cut into)")
+
+
 def _check_config(cfg: EpisodeConfig) -> None:
     choices = {"target_pattern": ("paper", "keyed"), "lighting": ("variable", "fixed"),
                "target_mask": ("rolled", "laminated"),
@@ -184,10 +223,12 @@ def _check_config(cfg: EpisodeConfig) -> None:
     for name in ("operator_confirm_catch", "operator_assist_success", "lamp_failure_prob", "mask_misalign_prob"):
         if getattr(cfg, name) > 1:
             raise ValueError(f"{name} = {getattr(cfg, name)!r} is a probability in [0, 1]")
-    for name in ("approach_step_in", "speed", "turn_rate_deg", "capture_margin_x_in", "capture_margin_y_in",
-                 "capture_margin_z_in", "search_roll_step_deg", "search_yaw_step_deg", "robot_field_length"):
+    for name in ("approach_step_in", "speed", "turn_rate_deg", "search_roll_step_deg", "search_yaw_step_deg",
+                 "robot_field_length", "finger_tip_clearance_in", "receptacle_diameter_in", "finger_chamfer_in",
+                 "vee_groove_width_in"):
         if getattr(cfg, name) <= 0:
             raise ValueError(f"{name} = {getattr(cfg, name)!r} must be > 0")
+    _check_capture_geometry(cfg)
     if cfg.mask_misalign_in > C.MASK_MISALIGN_MAX_IN:
         raise ValueError(f"mask_misalign_in = {cfg.mask_misalign_in!r} must be at most {C.MASK_MISALIGN_MAX_IN} in "
                          "(half the 2 in target plate: a mask moved farther is off its target)")

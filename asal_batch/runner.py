@@ -27,6 +27,7 @@ from asal_batch import constants as C
 from asal_batch.compile_cache import enable_compile_cache
 from asal_batch.episode import SCENARIO_NAMES, EpisodeConfig, EpisodeParams, build_install_table, sample_batch
 from asal_batch.guidance import procedure as P
+from asal_batch.limit_state import limit_state_columns
 from asal_batch.plants import batch_model as bm
 from asal_batch.plants import grasp as G
 from asal_batch.sensing import NoiseModelParams
@@ -195,7 +196,7 @@ class Runner:
             if backend == "mjx":
                 g = fns["grasp_mjx"](self.table, knobs, p, a, jf)
             else:
-                g = G.run_grasp_native(knobs, self.table, p, a, f)
+                g = G.run_grasp_native(knobs, self.table, p, a, f, geometry=cfg.capture_geometry())
             return outcome_frame(self.table_np, p, a, g, seed, point).iloc[:n].reset_index(drop=True)
 
         df = attempt(params)
@@ -254,6 +255,7 @@ def outcome_frame(table, params, ap, gs, seed, point) -> pd.DataFrame:
     p = jax.tree.map(np.asarray, params)
     inst = p.install
     failure = np.where(a.failure != 0, a.failure, g.failure)
+    root_failure = failure
     wrong = (a.wrong & a.have & table.has_rec[inst]).any(axis=1)
     # A wrong stored target is the root cause of whatever then went wrong.
     failure = np.where((failure != 0) & wrong, int(P.Failure.WRONG_TARGET), failure)
@@ -286,6 +288,9 @@ def outcome_frame(table, params, ap, gs, seed, point) -> pd.DataFrame:
         "lamps_failed": (p.lamps < 0.5).sum(axis=(1, 2)).astype(np.int32),
         "masks_misaligned": (p.mask_misaligned & table.has_rec[inst]).sum(axis=1).astype(np.int32),
     })
+    # How close the episode came to failing (asal_batch.limit_state).
+    cols.update(limit_state_columns(root_failure, g.capture_margin, g.joint_margin,
+                                    np.minimum(a.min_clearance, g.min_clearance)))
     # Every sampled parameter, flattened.
     for name in ("groove_offset", "target_offset", "fab_bias", "robot_bias", "vap_error", "cam_mount",
                  "axis_tilt", "mask_shift"):

@@ -71,15 +71,18 @@ def test_mjx_agrees_with_the_c_engine():
     np.testing.assert_allclose(mjx.groove_offset[both] / cp.IN, native.groove_offset[both] / cp.IN, atol=0.02)
 
 
-def test_geometry_from_study_reads_config_keys(tmp_path):
+def test_capture_zone_command_reads_the_study_geometry(tmp_path, capsys):
+    """The study's [config] geometry keys reach the contact model, validated as `run` does."""
     f = tmp_path / "s.toml"
-    f.write_text("[config]\nfinger_friction = 0.3\nfinger_chamfer_in = 0.2\nepisodes_other = 1\n")
-    g = cp.geometry_from_study(str(f))
+    f.write_text('[study]\nname = "g"\n[config]\nfinger_friction = 0.3\nfinger_chamfer_in = 0.2\n')
+    from asal_batch.study.config import load_study
+
+    g = load_study(f).config.capture_geometry()
     assert (g.finger_friction, g.chamfer_in) == (0.3, 0.2)
     assert g.tip_clearance_in == cp.C.FINGER_TIP_CLEARANCE_IN
-    f.write_text("[config]\nfinger_friction = -1\n")
-    with pytest.raises(ValueError, match="finger_friction"):
-        cp.geometry_from_study(str(f))
+    f.write_text('[study]\nname = "g"\n[config]\nfinger_friction = -1\n')
+    assert cli.main(["capture-zone", str(f), "--out", str(tmp_path / "o")]) == cli.EXIT_USAGE
+    assert "finger_friction" in capsys.readouterr().err
 
 
 def test_capture_zone_command_writes_csv_and_figure(tmp_path, capsys):

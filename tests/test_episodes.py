@@ -62,7 +62,11 @@ def test_episode_replayed_alone_equals_its_row(runner, mjx_batch):
 @pytest.mark.parametrize("change, match", [
     ({"lighting": "dim"}, "lighting"),
     ({"lens": "8mm"}, "lens"),
-    ({"capture_margin_y_in": 0.0}, "capture_margin_y_in"),
+    ({"vee_groove_width_in": 0.0}, "vee_groove_width_in"),
+    ({"vee_groove_width_in": 0.15}, "wider than the 0.2 in finger blade"),
+    ({"receptacle_diameter_in": 1.8}, "below finger_tip_clearance_in"),
+    ({"finger_chamfer_in": 0.6}, "finger_chamfer_in"),
+    ({"finger_friction": -0.1}, "finger_friction"),
     ({"operator_assist_success": 1.5}, "operator_assist_success"),
     ({"strut_length_sigma": -1.0}, "strut_length_sigma"),
     ({"max_attempts": 0}, "max_attempts"),

@@ -47,15 +47,18 @@ def test_fixed_lighting_fails_identification_close_in(run):
     assert variable.robot_time_s.mean() < fixed.robot_time_s.mean()
 
 
-def test_y_capture_margin_shrunk_below_pose_error_lowers_success(run):
+def test_narrow_vee_groove_under_a_larger_y_error_lowers_success(run):
+    """The physics' Y zone is half the vee groove's width (paper §3): at the narrowest
+    groove the blade fits (0.22 in, +/-0.11 in) and a hand-eye calibration three times
+    the default's (Y capture errors up to about 0.4 in), captures miss in Y."""
     base = run().success.mean()
-    # The Y pose error (camera calibration, dot placement, robot repeatability) is
-    # about 0.04 in: a 0.05 in margin must cost at least 10 points of success.
-    tight = run(capture_margin_y_in=0.05)
+    tight = run(vee_groove_width_in=0.22, camera_mount_sigma=3e-3)
+    # At least 10 points of success lost (seed 0 gave 48 points), nearly all in Y.
     assert tight.success.mean() <= base - 0.10
-    assert (tight.failure == "capture_miss_y").sum() > 0
-    # Widening the margin cannot raise success past 100 % nor below the baseline.
-    wide = run(capture_margin_y_in=0.5)
+    misses = tight.failure.str.startswith("capture_miss")
+    assert (tight.failure[misses] == "capture_miss_y").mean() >= 0.9
+    # A wider groove cannot do worse than the paper's, nor better than 100 %.
+    wide = run(vee_groove_width_in=0.7)
     assert base <= wide.success.mean() <= 1.0
 
 
@@ -75,7 +78,7 @@ def test_study_points_share_one_compile(run):
     fns = batch_functions()
     names = ("sample", "approach", "grasp_mjx")
     before = {n: fns[n]._cache_size() for n in names}
-    for changes in ({"capture_margin_x_in": 0.5}, {"gravity_scale": 0.5, "lens": "6mm"},
+    for changes in ({"vee_groove_width_in": 0.4}, {"gravity_scale": 0.5, "lens": "6mm"},
                     {"search_roll_limit_deg": 2.0, "target_pattern": "keyed"}):
         assert len(run(**changes)) == 204
     assert {n: fns[n]._cache_size() for n in names} == before

@@ -35,7 +35,9 @@ EPISODES = 10  # per install
 INSTALLS = (1, 2, 3, 4)
 #: Successes of each point (of 40): margin 0.1 fails more than margin 0.25.
 SUCCESSES = (20, 35, 38, 40)
-MARGINS_Y = (0.1, 0.1, 0.25, 0.25)
+GROOVES = (0.3, 0.3, 0.5, 0.5)
+#: The Y half-width the contact physics gives each groove (asal-batch capture-zone: w / 2 + 0.004 in).
+ZONE_Y = {w: 0.5 * w for w in GROOVES}
 #: |capture error| per axis on the left fingers of every capture [in].
 ERR_L = {"x": 0.1, "y": 0.08, "z": 0.2}
 
@@ -51,7 +53,7 @@ batch_size = 40
 method = "grid"
 
 [sweep.factors]
-capture_margin_y_in = [0.1, 0.25]
+vee_groove_width_in = [0.3, 0.5]
 lighting = ["fixed", "variable"]
 """
 
@@ -106,7 +108,7 @@ def results(tmp_path_factory):
     src.write_text(STUDY, encoding="utf-8")
     study = load_study(src)
     points = study.points()
-    assert [p["capture_margin_y_in"] for p in points] == list(MARGINS_Y)
+    assert [p["vee_groove_width_in"] for p in points] == list(GROOVES)
     store = ResultStore.create(root, study.name, "synthetic", len(points), 1, len(INSTALLS) * EPISODES)
     for i, (over, k) in enumerate(zip(points, SUCCESSES)):
         store.write_part(i, 0, synthetic_point(i, k, over["lighting"] == "fixed"))
@@ -123,7 +125,7 @@ def report(results):
 
 TABLES = ("success_by_point", "success_by_scenario", "installs", "failures", "interventions", "robot_time",
           "capture_margins", "paper_comparison", "sensitivity")
-FIGURES = ("success_vs_capture_margin_y_in", "success_vs_lighting", "heatmap_capture_margin_y_in__lighting",
+FIGURES = ("success_vs_vee_groove_width_in", "success_vs_lighting", "heatmap_vee_groove_width_in__lighting",
            "success_by_scenario", "capture_margin", "capture_consumption", "sensitivity")
 
 
@@ -150,7 +152,7 @@ def test_success_per_point_has_the_wilson_intervals_of_the_counts(report):
     t = pd.read_csv(out / "tables/success_by_point.csv")
     assert list(t["successes"]) == list(SUCCESSES)
     assert list(t["episodes"]) == [40] * 4
-    assert list(t["capture_margin_y_in"]) == list(MARGINS_Y)
+    assert list(t["vee_groove_width_in"]) == list(GROOVES)
     assert list(t["lighting"]) == ["fixed", "variable", "fixed", "variable"]
     # Closed forms of the Wilson bounds: k = n gives [n / (n + z^2), 1]; k = n/2 is symmetric
     # about 1/2 with half-width z sqrt(n/4 + z^2/4) / (n + z^2).
@@ -171,9 +173,11 @@ def test_capture_margins_are_measured_against_each_points_margin(report):
     _, out = report
     m = pd.read_csv(out / "tables/capture_margins.csv")
     y = m[(m["axis"] == "y") & (m["scenario"] == "all")].set_index("point")
-    assert list(y["margin_in"]) == list(MARGINS_Y)
+    # The margin of each point is the physics' zone for its groove, within the 0.0016 scaled
+    # (0.0004 in) resolution of its table and the 0.004 in the blade's bevel adds.
+    assert np.allclose(y["margin_in"], [ZONE_Y[w] for w in GROOVES], atol=0.006)
     assert np.allclose(y["p997_abs_err_in"], ERR_L["y"])
-    assert np.allclose(y["p997_over_margin"], [ERR_L["y"] / v for v in MARGINS_Y])
+    assert np.allclose(y["p997_over_margin"], ERR_L["y"] / y["margin_in"])
     # 40 left + 30 right fingers closed per point, less the two of episode 0 of the
     # points where it failed before the grasp (points 0-2; point 3 has no failure).
     assert list(y["captures"]) == [68, 68, 68, 70]
@@ -214,7 +218,7 @@ def test_paper_comparison_rows(report):
     assert pc.loc["fixed lighting fails identification at close range", "agreement"] == "consistent"
     assert pc.loc["12 mm lens chosen for X accuracy", "agreement"] == "n/a in this run"
     assert pc.loc["whole truss assembled", "agreement"] == "n/a in this run"
-    assert pc.loc["capture zones", "agreement"] == "consistent (input)"
+    assert pc.loc["capture zones", "agreement"] == "consistent"  # the physics' zone within 15 %
     for row in pc.itertuples():
         assert row.section.startswith("§")
 
@@ -225,7 +229,7 @@ def test_sensitivity_table_of_the_grid(report):
     succ = s[s["output"] == "success_pct"].set_index("factor")
     # Grid levels are the classes: two each.
     assert list(succ["classes"]) == [2, 2]
-    assert succ.loc["capture_margin_y_in", "S1_raw"] > succ.loc["lighting", "S1_raw"]
+    assert succ.loc["vee_groove_width_in", "S1_raw"] > succ.loc["lighting", "S1_raw"]
 
 
 def test_sensitivity_recovers_a_known_dependence():

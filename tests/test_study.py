@@ -101,7 +101,9 @@ BAD = [
     ("[config]\nrelieve_roll = \"yes\"\n", ["[config] relieve_roll = 'yes'", "true or false"]),
     ("[config]\nlens = 12\n", ["[config] lens = 12", "string", 'lens = "12mm"']),
     ("[config]\nmax_attempts = 0\n", ["[config] max_attempts = 0", "1 to 5"]),
-    ("[config]\ncapture_margin_y_in = -0.1\n", ["[config] capture_margin_y_in = -0.1", ">= 0"]),
+    ("[config]\nvee_groove_width_in = -0.1\n", ["[config] vee_groove_width_in = -0.1", ">= 0"]),
+    ("[config]\ncapture_margin_y_in = 0.25\n", ["capture_margin_y_in was removed", "vee_groove_width_in",
+                                              "capture-zone"]),
     ("[study]\nepisodes = \n", ["invalid TOML", "line 2"]),
     ("[study]\nname = \"x\"\nname = \"y\"\n", ["invalid TOML", "line 3"]),
 ]

@@ -43,14 +43,14 @@ def write(tmp_path: Path, text: str, name: str = "trial.toml") -> Path:
 def test_grid_expands_every_combination_first_factor_slowest(tmp_path):
     study = load_study(write(tmp_path, TINY.format(episodes=2) + '[sweep]\nmethod = "grid"\n[sweep.factors]\n'
                                                                 'lighting = ["fixed", "variable"]\n'
-                                                                'capture_margin_y_in = [0.05, 0.1, 0.25]\n'))
+                                                                'vee_groove_width_in = [0.3, 0.4, 0.5]\n'))
     points = expand_points(study)
     assert len(points) == 6
-    assert points[0] == {"lighting": "fixed", "capture_margin_y_in": 0.05}
-    assert points[2] == {"lighting": "fixed", "capture_margin_y_in": 0.25}
-    assert points[3] == {"lighting": "variable", "capture_margin_y_in": 0.05}
+    assert points[0] == {"lighting": "fixed", "vee_groove_width_in": 0.3}
+    assert points[2] == {"lighting": "fixed", "vee_groove_width_in": 0.5}
+    assert points[3] == {"lighting": "variable", "vee_groove_width_in": 0.3}
     cfgs = point_configs(study)
-    assert cfgs[4] == EpisodeConfig(lighting="variable", capture_margin_y_in=0.1)
+    assert cfgs[4] == EpisodeConfig(lighting="variable", vee_groove_width_in=0.4)
 
 
 def test_no_sweep_is_one_point(tmp_path):
@@ -103,8 +103,8 @@ BAD_SWEEPS = [
      ["low must be less than high"]),
     ('[sweep]\nmethod = "grid"\n[sweep.factors]\nlighting = ["fixed", "dim"]\n',
      ["point 1 (lighting = 'dim')", "lighting = 'dim' is not allowed", "'variable'"]),
-    ('[sweep]\nmethod = "grid"\n[sweep.factors]\ncapture_margin_y_in = [0.1, -0.1]\n',
-     ["point 1 (capture_margin_y_in = -0.1)", ">= 0"]),
+    ('[sweep]\nmethod = "grid"\n[sweep.factors]\nvee_groove_width_in = [0.3, -0.1]\n',
+     ["point 1 (vee_groove_width_in = -0.1)", ">= 0"]),
     ('[sweep]\nmethod = "sobol"\npoints = 4\n[sweep.factors]\noperator_assist_success = { low = 0.5, high = 1.5 }\n',
      ["high end", "operator_assist_success = 1.5", "probability"]),
     ('[sweep]\nmethod = "grid"\n[sweep.factors]\nrelieve_roll = ["yes"]\n', ["value 'yes'", "true or false"]),

@@ -21,7 +21,7 @@ from asal_batch import constants as C
 from asal_batch import sensing as noise_model
 from asal_batch.guidance import operator as O
 from asal_batch.guidance.alignment import alignment
-from asal_batch.guidance.collision import collides
+from asal_batch.guidance.collision import FAR_CLEARANCE, clearance
 from asal_batch.guidance.failure import Failure
 from asal_batch.guidance.frames import CAM_POS, CAM_ROT, IN, aim, camera_true, pitch_up, robot_true_pose, rotvec
 from asal_batch.guidance.search import search_angles, search_pose, search_status, search_step
@@ -65,6 +65,7 @@ class ApproachState(NamedTuple):
     collided: jnp.ndarray
     n_collision_stop: jnp.ndarray  # a collision stopped the approach or search (0 or 1)
     n_collision_abort: jnp.ndarray  # ... and the operator aborted to the VAP (an intervention)
+    min_clearance: jnp.ndarray  # smallest end-effector-to-strut clearance at an image pose [m]
 
 
 class ApproachConsts(NamedTuple):
@@ -126,7 +127,7 @@ def approach_init(cfg, row) -> ApproachState:
         needed_search=jnp.zeros((), bool), search_found=jnp.zeros((), bool), n_images=z,
         n_within=jnp.zeros(3, jnp.int32), n_angle_bad=z,
         id_fail_near=z, id_fail_far=z, n_in_view=z, collided=jnp.zeros((), bool), n_collision_stop=z,
-        n_collision_abort=z)
+        n_collision_abort=z, min_clearance=jnp.asarray(FAR_CLEARANCE, jnp.float32))
 
 
 def approach_keys(params):
@@ -291,10 +292,12 @@ def _collision_stop(cfg, row, active, p_true, r_true):
     re-initiates vision guidance from the VAP as after any abort.
 
     Returns:
-        ``(hit, operator_abort)``.
+        ``(hit, operator_abort, clearance)``, the last the pose's smallest
+        clearance to a pre-installed strut [m] (negative in contact).
     """
-    hit = collides(p_true, r_true, row.obstacles, row.obstacle_ok) & active
-    return hit, hit & cfg.collision_operator
+    gap = clearance(p_true, r_true, row.obstacles, row.obstacle_ok)
+    hit = (gap < 0) & active
+    return hit, hit & cfg.collision_operator, gap
 
 
 def tick_decide(cfg, consts: ApproachConsts, params, row, st: ApproachState, pose: TickPose, sels, owns):
@@ -313,7 +316,7 @@ def tick_decide(cfg, consts: ApproachConsts, params, row, st: ApproachState, pos
     active = st.mode <= 1
     searching = st.mode == 1
     # Contact on arrival at this pose stops the robot before anything else is decided.
-    hit, op_abort = _collision_stop(cfg, row, active, p_true, r_true)
+    hit, op_abort, gap = _collision_stop(cfg, row, active, p_true, r_true)
     look = row.has_rec & active & jnp.where(searching, jnp.arange(2) == st.search_side, True)
     found = sels.found & look
     est, have, wrong = _estimates(st, r_cmd, sels, found, offset_gt)
@@ -365,7 +368,8 @@ def tick_decide(cfg, consts: ApproachConsts, params, row, st: ApproachState, pos
         robot_time=robot_time, needed_search=st.needed_search | start_search,
         search_found=st.search_found | (search_done & ~hit),
         collided=st.collided | hit, n_collision_stop=st.n_collision_stop + hit.astype(jnp.int32),
-        n_collision_abort=st.n_collision_abort + op_abort.astype(jnp.int32))
+        n_collision_abort=st.n_collision_abort + op_abort.astype(jnp.int32),
+        min_clearance=jnp.where(active, jnp.minimum(st.min_clearance, gap), st.min_clearance))
 
 
 def approach(cfg, nparams, row, params):

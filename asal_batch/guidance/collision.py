@@ -46,13 +46,23 @@ def segment_distance(p1, q1, p2, q2):
     return jnp.linalg.norm((p1 + s * d1) - (p2 + t * d2))
 
 
-def collides(p_tool, r_tool, obstacles, obstacle_ok):
-    """Whether the end-effector's proxies touch any pre-installed strut."""
+#: Clearance reported when no pre-installed strut is near [m] (the limit state's
+#: collision term is then 1 or more). choice: 1 m, far beyond any end-effector move.
+FAR_CLEARANCE = 1.0
+
+
+def clearance(p_tool, r_tool, obstacles, obstacle_ok):
+    """Smallest surface distance [m] between the end-effector's proxies and any
+    pre-installed strut: negative when they overlap (contact)."""
     ends = jnp.einsum("ij,kej->kei", r_tool, EE_PROXIES) + p_tool  # (n_proxies, 2, 3)
 
     def one(ob):
         return jax.vmap(lambda e: segment_distance(e[0], e[1], ob[0], ob[1]))(ends)
 
-    dist = jax.vmap(one)(obstacles)  # (n_obs, n_proxies)
-    hit = dist < (EE_PROXY_RADIUS + STRUT_RADIUS)[None]
-    return jnp.any(hit & obstacle_ok[:, None])
+    gap = jax.vmap(one)(obstacles) - (EE_PROXY_RADIUS + STRUT_RADIUS)[None]  # (n_obs, n_proxies)
+    return jnp.min(jnp.where(obstacle_ok[:, None], gap, FAR_CLEARANCE))
+
+
+def collides(p_tool, r_tool, obstacles, obstacle_ok):
+    """Whether the end-effector's proxies touch any pre-installed strut."""
+    return clearance(p_tool, r_tool, obstacles, obstacle_ok) < 0

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 from asal_batch import constants as C
 from asal_batch.guidance import operator as O
 from asal_batch.guidance import supervisor as S
+from asal_batch.guidance.collision import FAR_CLEARANCE
 from asal_batch.guidance.frames import H, IN, SIDE_SIGN, rot_x, rot_z
 
 #: Grasp slots (robot moves) of the longest sequence.
@@ -152,6 +153,9 @@ class GraspState(NamedTuple):
     robot_time: jnp.ndarray
     collided: jnp.ndarray
     misalign_deg: jnp.ndarray  # (2,) strut-to-receptacle axis angle after the last move
+    capture_margin: jnp.ndarray  # (2,) normalised capture margin at each close (limit state; +inf: none)
+    min_clearance: jnp.ndarray  # smallest end-effector-to-strut clearance after a move [m]
+    joint_margin: jnp.ndarray  # 1 - misalignment / tolerance at the joint mating check (+inf: not checked)
 
 
 def grasp_init(ap) -> GraspState:
@@ -160,7 +164,8 @@ def grasp_init(ap) -> GraspState:
                       done=ap.mode != 2, failure=ap.failure, capture_err=jnp.zeros((2, 3)),
                       n_assist=jnp.zeros((), jnp.int32), n_abort=jnp.zeros((), jnp.int32),
                       peak_torque=jnp.zeros(()), robot_time=jnp.zeros(()), collided=jnp.zeros((), bool),
-                      misalign_deg=jnp.zeros(2))
+                      misalign_deg=jnp.zeros(2), capture_margin=jnp.full(2, jnp.inf),
+                      min_clearance=jnp.asarray(FAR_CLEARANCE, jnp.float32), joint_margin=jnp.full((), jnp.inf))
 
 
 def grasp_command(cfg, plan, gs: GraspState, row):
@@ -196,6 +201,37 @@ def _roll_relief(cfg, gs: GraspState, act, row, torque):
     return relieve, gs.roll_offset + jnp.where(relieve, gain * twist, 0.0)
 
 
+class CloseRequest(NamedTuple):
+    """The finger pairs a slot closes and where (what the plant's contact physics needs)."""
+
+    closing: jnp.ndarray  # (2,) pairs closing on a receptacle in this slot
+    absent: jnp.ndarray  # (2,) of those, the ones whose cross-fire sensor reads nothing
+    assist_ok: jnp.ndarray  # the operator's repositioning of this slot succeeds
+    assisted: jnp.ndarray  # (2,) pairs the operator put onto their receptacles
+    rel_eff: jnp.ndarray  # (2, 3) groove minus finger centre each pair closes at [m]
+
+
+def close_request(cfg, params, plan, row, gs: GraspState, sense, key) -> CloseRequest:
+    """Which finger pairs close after this slot's move, and at what offset.
+
+    The controller closes the pairs its sequence closes here; a pair whose
+    cross-fire beam reads nothing calls the operator (paper §6), who may put the
+    fingers on the receptacle, leaving ``operator_assist_residual_in``. The
+    plant then closes the fingers with contact physics at ``rel_eff``.
+    """
+    _, _, acts = plan
+    k = jnp.minimum(gs.slot, GRASP_SLOTS - 1)
+    act = jnp.where(gs.done, NONE, acts[k])
+    rel = sense["rel"]
+    beam = S.crossfire(cfg, rel)
+    closing = jnp.array([(act == CLOSE_L) | (act == CLOSE_BOTH), (act == CLOSE_R) | (act == CLOSE_BOTH)])
+    closing = closing & row.has_rec & ~gs.captured
+    absent = closing & ~beam
+    assist_ok, assisted, residual = O.manual_assist(cfg, params, gs.slot, absent, key)
+    rel_eff = jnp.where(assisted[:, None], residual, rel)
+    return CloseRequest(closing, absent, assist_ok, assisted, rel_eff)
+
+
 def grasp_after_move(cfg, params, plan, row, gs: GraspState, sense, key):
     """Decide after the slot's move, from what the sensors report.
 
@@ -209,8 +245,11 @@ def grasp_after_move(cfg, params, plan, row, gs: GraspState, sense, key):
             finger centre in the end-effector frame (for the cross-fire bits and
             the outcome), ``torque`` (3,) wrist torque in the sensor frame,
             ``clocking`` (2,) [rad] rotation of each receptacle about the strut axis
-            against the end-effector (the joint-mating error), ``collided`` and
-            ``move_time``.
+            against the end-effector (the joint-mating error), ``clearance`` [m]
+            to the nearest pre-installed strut, ``move_time``, and for the pairs
+            :func:`close_request` closes, ``seated`` (2,) (the contact physics'
+            capture) and ``capture_margin`` (2,) (its normalised distance to the
+            capture zone's boundary, :func:`asal_batch.plants.capture_table.capture_margin`).
         key: PRNG key.
 
     Returns:
@@ -219,26 +258,30 @@ def grasp_after_move(cfg, params, plan, row, gs: GraspState, sense, key):
     _, _, acts = plan
     k = jnp.minimum(gs.slot, GRASP_SLOTS - 1)
     act = jnp.where(gs.done, NONE, acts[k])
-    rel = sense["rel"]
-    beam = S.crossfire(rel)
-    closing = jnp.array([(act == CLOSE_L) | (act == CLOSE_BOTH), (act == CLOSE_R) | (act == CLOSE_BOTH)])
-    closing = closing & row.has_rec & ~gs.captured
-    absent = closing & ~beam
-    assist_ok, assisted, residual = O.manual_assist(cfg, params, gs.slot, absent, key)
-    capture, missed, abort, miss_axis = S.verify_capture(cfg, rel, closing, absent, assist_ok, assisted, residual)
-    capture_err = jnp.where(closing[:, None], rel, gs.capture_err)
+    req = close_request(cfg, params, plan, row, gs, sense, key)
+    closing, absent = req.closing, req.absent
+    capture, missed, abort, miss_axis = S.verify_capture(cfg, closing, absent, req.assist_ok, sense["seated"],
+                                                         req.rel_eff)
+    capture_err = jnp.where(closing[:, None], sense["rel"], gs.capture_err)
+    closed = capture | missed
+    capture_margin = jnp.where(closed, sense["capture_margin"], gs.capture_margin)
     relieve, roll_offset = _roll_relief(cfg, gs, act, row, sense["torque"])
     captured = gs.captured | capture
     last = gs.slot >= GRASP_SLOTS - 1
     all_captured = jnp.all(captured | ~row.has_rec)
+    sense = dict(sense, collided=sense["clearance"] < 0)
     failure, mis = S.grasp_failure(cfg, gs.failure, row, sense, missed, miss_axis, abort, all_captured, last)
     done = gs.done | last | (failure != 0)
+    # The joint mating check's margin (paper §4), where grasp_failure makes the check.
+    joint = jnp.min(jnp.where(row.has_rec, 1.0 - mis / cfg.joint_tolerance_deg, jnp.inf))
+    joint_margin = jnp.where(all_captured & last, joint, gs.joint_margin)
     step_time = jnp.where(gs.done, 0.0, sense["move_time"] + cfg.finger_time * jnp.any(closing)
                           + cfg.relieve_time * relieve
                           + O.intervention_time(cfg, jax.random.fold_in(key, 6), jnp.any(absent)))
     return gs._replace(
         slot=gs.slot + 1, roll_offset=roll_offset, captured=captured, done=done, failure=failure,
-        capture_err=capture_err, n_assist=gs.n_assist + jnp.sum(assisted), n_abort=gs.n_abort + abort,
+        capture_err=capture_err, n_assist=gs.n_assist + jnp.sum(req.assisted), n_abort=gs.n_abort + abort,
         peak_torque=jnp.maximum(gs.peak_torque, jnp.where(gs.done, 0.0, jnp.abs(sense["torque"][0]))),
         robot_time=gs.robot_time + step_time, collided=gs.collided | sense["collided"],
-        misalign_deg=jnp.where(row.has_rec, mis, 0.0)), capture
+        misalign_deg=jnp.where(row.has_rec, mis, 0.0), capture_margin=capture_margin,
+        min_clearance=jnp.minimum(gs.min_clearance, sense["clearance"]), joint_margin=joint_margin), capture

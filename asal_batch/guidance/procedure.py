@@ -45,7 +45,7 @@ from asal_batch.guidance.approach import (
     tick_decide,
     tick_pose,
 )
-from asal_batch.guidance.collision import EE_PROXIES, EE_PROXY_RADIUS, STRUT_RADIUS, collides, segment_distance
+from asal_batch.guidance.collision import EE_PROXIES, EE_PROXY_RADIUS, STRUT_RADIUS, clearance, collides, segment_distance
 from asal_batch.guidance.failure import FAILURE_MESSAGES, Failure
 from asal_batch.guidance.frames import (
     CAM_POS,
@@ -71,7 +71,9 @@ from asal_batch.guidance.grasp import (
     RELIEF_GAIN,
     RELIEVE,
     RELIEVE_AHEAD,
+    CloseRequest,
     GraspState,
+    close_request,
     grasp_after_move,
     grasp_command,
     grasp_init,
@@ -82,9 +84,9 @@ from asal_batch.guidance.search import search_step
 __all__ = [
     "APPROACH_TICKS", "ApproachConsts", "ApproachState", "TickPose", "approach", "approach_active",
     "approach_consts", "approach_finish", "approach_init", "approach_keys", "noise_sense", "tick_decide",
-    "tick_pose", "alignment", "EE_PROXIES", "EE_PROXY_RADIUS", "STRUT_RADIUS", "collides", "segment_distance",
+    "tick_pose", "alignment", "EE_PROXIES", "EE_PROXY_RADIUS", "STRUT_RADIUS", "clearance", "collides", "segment_distance",
     "FAILURE_MESSAGES", "Failure", "CAM_POS", "CAM_ROT", "H", "IN", "SIDE_SIGN", "aim", "camera_true",
     "pitch_up", "robot_true_pose", "rot_x", "rot_z", "rotvec", "CLOSE_BOTH", "CLOSE_L", "CLOSE_R",
-    "GRASP_SLOTS", "NONE", "RELIEF_AHEAD_FACTOR", "RELIEF_GAIN", "RELIEVE", "RELIEVE_AHEAD", "GraspState",
-    "grasp_after_move", "grasp_command", "grasp_init", "grasp_plan", "search_step",
+    "GRASP_SLOTS", "NONE", "RELIEF_AHEAD_FACTOR", "RELIEF_GAIN", "RELIEVE", "RELIEVE_AHEAD", "CloseRequest", "GraspState",
+    "close_request", "grasp_after_move", "grasp_command", "grasp_init", "grasp_plan", "search_step",
 ]

@@ -14,47 +14,50 @@ import jax.numpy as jnp
 from asal_batch import constants as C
 from asal_batch.guidance.failure import Failure
 from asal_batch.guidance.frames import IN
+from asal_batch.plants.capture_table import axis_excess
 
 
-def crossfire(rel):
+def crossfire(cfg, rel):
     """Cross-fire beam of each finger pair (fig. 9): blocked by the receptacle body
     between the jaws.
 
     Args:
+        cfg: Configuration (the open finger tips' clearance).
         rel: (2, 3) true groove minus finger centre in the end-effector frame [m].
 
     Returns:
         (2,) bool: the sensor reads a receptacle present.
     """
     return (jnp.abs(rel[:, 0]) <= 0.5 * C.RECEPTACLE_OUTER_DIAMETER_IN * IN) & \
-        (jnp.abs(rel[:, 2]) <= 0.5 * C.FINGER_TIP_CLEARANCE_IN * IN) & \
+        (jnp.abs(rel[:, 2]) <= 0.5 * cfg.finger_tip_clearance_in * IN) & \
         (jnp.abs(rel[:, 1]) <= C.CROSSFIRE_REACH_Y_IN * IN)
 
 
-def verify_capture(cfg, rel, closing, absent, assist_ok, assisted, residual):
-    """What closing finger pairs do: capture inside the capture zone, or miss.
+def verify_capture(cfg, closing, absent, assist_ok, seated, rel_eff):
+    """What closing finger pairs do: capture a receptacle the close seated, or miss.
+
+    The contact physics of the plant decided ``seated``; the fingers' closure
+    sensors report it (a finger pair that closes on nothing, or stops on a
+    shoulder, does not read closed on a receptacle).
 
     Args:
-        cfg: Configuration (the capture margins).
-        rel: (2, 3) true groove minus finger centre [m].
+        cfg: Configuration (``capture_radius``, the zone the miss axis is judged against).
         closing: (2,) finger pairs closing on a receptacle in this slot.
         absent: (2,) of those, the ones whose cross-fire sensor reads nothing.
         assist_ok: The operator's repositioning of this slot succeeds.
-        assisted: (2,) finger pairs the operator put onto their receptacles.
-        residual: (2, 3) the error those pairs are left with [m] (operator.manual_assist).
+        seated: (2,) the close left the receptacle seated in the vee (plant physics).
+        rel_eff: (2, 3) the offset each pair closed at [m] (after an assist, its residual).
 
     Returns:
         ``(capture, missed, abort, miss_axis)``: the captures, the misses, the
         operator's abort (an absent receptacle not repositioned) and the tool axis
-        (0 X, 1 Y, 2 Z) a miss was furthest outside.
+        (0 X, 1 Y, 2 Z) a miss was furthest out along, against the zone's half-widths.
     """
-    margins = jnp.array([cfg.capture_margin_x_in, cfg.capture_margin_y_in, cfg.capture_margin_z_in]) * IN
-    rel_eff = jnp.where(assisted[:, None], residual, rel)
-    inside = jnp.all(jnp.abs(rel_eff) <= margins, axis=-1)
-    capture = closing & ~(absent & ~assist_ok) & inside
-    missed = closing & ~(absent & ~assist_ok) & ~inside
+    closes = closing & ~(absent & ~assist_ok)
+    capture = closes & seated
+    missed = closes & ~seated
     abort = jnp.any(absent & ~assist_ok)
-    excess = jnp.abs(rel_eff) / margins
+    excess = axis_excess(cfg.capture_radius, rel_eff)
     miss_axis = jnp.argmax(jnp.where(missed[:, None], excess, -1.0).max(axis=0))
     return capture, missed, abort, miss_axis
 

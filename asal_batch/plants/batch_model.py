@@ -20,10 +20,17 @@ What is integrated physics and what is exact kinematics (the design decision):
   compensated by the robot. The wrist is a heavy free body whose pose is written
   every physics step (MJX 3.17 does not move children of mocap bodies, so a mocap
   wrist cannot carry the end-effector there).
-* Finger-receptacle contact is not integrated: whether a closing finger pair
-  captures its receptacle is decided from the capture zone (paper §3) and the
-  cross-fire sensor, both exact geometry. Collisions with pre-installed struts
-  are detected geometrically (capsule distances), not resolved.
+* Finger-receptacle contact is integrated in its own model, at each close: the
+  fingers with their chamfered prongs closing on the receptacle's vee groove on
+  its compliant mount (:mod:`asal_batch.plants.capture`, explicit contact pairs).
+  The C-engine plant runs that contact rollout at the offset each pair closes
+  at; the MJX plant reads the capture zone the same physics measured
+  (:mod:`asal_batch.plants.capture_table`), since a contact rollout per slot under
+  ``vmap`` would cost every episode every slot. A seated receptacle is then held
+  at its pair's capture centre by the ``connect`` equality, so a receptacle the
+  close had to drag loads the structure and the wrist sensor reads it.
+  Collisions with pre-installed struts are detected geometrically (capsule
+  distances), not resolved.
 
 Per-episode quantities (pivot positions and axes, stiffnesses, rest positions,
 constraint anchors, wrist stiffness) are model fields batched along axis 0, so a

@@ -428,48 +428,6 @@ def capture_zone(g: CaptureGeometry = CaptureGeometry(), backend: str = "mujoco"
     return pd.DataFrame(rows), sweep
 
 
-#: ``[config]`` keys of a study file that set the capture geometry, with the
-#: :class:`CaptureGeometry` field each sets. ``EpisodeConfig`` does not hold them
-#: yet (issue 17, phase 2): a study file is read for whichever of them it names.
-CONFIG_KEYS = {
-    "finger_tip_clearance_in": "tip_clearance_in",
-    "receptacle_diameter_in": "groove_diameter_in",
-    "finger_chamfer_in": "chamfer_in",
-    "vee_groove_width_in": "groove_width_in",
-    "finger_friction": "finger_friction",
-}
-
-
-def geometry_from_study(path: str | None) -> CaptureGeometry:
-    """The capture geometry of a study file's ``[config]`` (defaults without one).
-
-    Keys of :data:`CONFIG_KEYS` present in ``[config]`` replace the defaults; every
-    other key is left to the study's own validation (this reads, it does not judge).
-
-    Raises:
-        OSError: The file cannot be read.
-        ValueError: The file is not TOML, or a geometry key is not a positive number.
-    """
-    g = CaptureGeometry()
-    if not path:
-        return g
-    import tomllib  # standard library; only a study file needs it
-
-    with open(path, "rb") as fh:
-        try:
-            cfg = tomllib.load(fh).get("config", {})
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"{path}: not a TOML file ({exc})") from None
-    changes = {}
-    for key, field in CONFIG_KEYS.items():
-        if key in cfg:
-            value = cfg[key]
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0:
-                raise ValueError(f"{path}: [config] {key} = {value!r} must be a positive number")
-            changes[field] = float(value)
-    return dataclasses.replace(g, **changes)
-
-
 def plot_capture_zone(sweep, zone, path: str) -> str:
     """Figure of capture against offset, one panel per tool axis; returns ``path``."""
     # matplotlib loads here, with the headless Agg backend: the physics does not need it.

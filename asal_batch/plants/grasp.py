@@ -14,6 +14,12 @@ import numpy as np
 
 from asal_batch.guidance import procedure as P
 from asal_batch.plants import batch_model as bm
+from asal_batch.plants import capture_table as T
+from asal_batch.plants.capture import CaptureGeometry, close_fingers
+
+#: Capture margin given to a close the C engine's physics missed but the table puts
+#: inside the zone (a boundary case): just below zero, so the limit state says "failed".
+MIN_MISS_MARGIN = 1e-6
 
 
 def mat_to_quat(r):
@@ -66,7 +72,20 @@ def sense_from(xmat_ee, site_xpos, xmat_rec, sensordata, row, params, p_true, r_
     ee_pitch = jnp.arctan2(xmat_ee[2, 0], xmat_ee[2, 2])
     clocking = jnp.abs(ee_pitch - params.axis_tilt[:, 0])
     return {"rel": rel, "torque": sensordata[3:6], "clocking": clocking,
-            "collided": P.collides(p_true, r_true, row.obstacles, row.obstacle_ok)}
+            "clearance": P.clearance(p_true, r_true, row.obstacles, row.obstacle_ok)}
+
+
+def close_with_table(cfg, params, plan, row, gs, sense, key):
+    """The MJX plant's close: the contact physics' capture zone, tabulated per geometry.
+
+    ``cfg.capture_radius`` is the boundary of the zone the C engine's contact
+    model captures (:mod:`asal_batch.plants.capture_table`); a close seats the
+    receptacle when its offset lies inside. Adds ``seated`` and ``capture_margin``
+    to ``sense``.
+    """
+    req = P.close_request(cfg, params, plan, row, gs, sense, key)
+    margin = T.capture_margin(cfg.capture_radius, req.rel_eff)
+    return dict(sense, seated=margin >= 0, capture_margin=margin)
 
 
 def _slot_controller(cfg, params, row, plan, gs, key):
@@ -133,6 +152,7 @@ def run_grasp_mjx(cfg, table, params, ap, fields, return_trace: bool = False):
             sense = sense_from(d.xmat[2], d.site_xpos, d.xmat[3:5], sensed[N_MOVE:].mean(axis=0),
                                row, p, p_true, r_true)
             sense["move_time"] = jnp.linalg.norm(p_true - p_prev) / cfg.speed
+            sense = close_with_table(cfg, p, plan, row, gs, sense, key)
             gs2, capture = P.grasp_after_move(cfg, p, plan, row, gs, sense, key)
             gs2 = jax.tree.map(lambda new, old: jnp.where(gs.done, old, new), gs2, gs)
             active = active | (capture & ~gs.done)
@@ -172,13 +192,34 @@ def _native_targets(p_prev, r_prev, p_true, r_true):
     return jax.vmap(wrist_targets)(p_prev, r_prev, p_true, r_true)
 
 
+def _native_sense(cfg, table, p, pl, g, o, pt, rt, pp, k):
+    """One episode's plant report, its closes and the table's margin at them."""
+    row = jax.tree.map(lambda x: x[p.install], table)
+    key = jax.random.split(jax.random.fold_in(p.key, 23), P.GRASP_SLOTS)[k]
+    sense = sense_from(o["xmat_ee"], o["site_xpos"], o["xmat_rec"], o["sensordata"], row, p, pt, rt)
+    sense["move_time"] = jnp.linalg.norm(pt - pp) / cfg.speed
+    req = P.close_request(cfg, p, pl, row, g, sense, key)
+    return row, key, sense, req, T.capture_margin(cfg.capture_radius, req.rel_eff)
+
+
+@jax.jit
+def _native_request(cfg, table, params, plan, gs, obs, p_true, r_true, p_prev, k):
+    """The finger pairs that close after this move and the offsets they close at."""
+    def one(p, pl, g, o, pt, rt, pp):
+        _, _, _, req, _ = _native_sense(cfg, table, p, pl, g, o, pt, rt, pp, k)
+        return req.closing & ~(req.absent & ~req.assist_ok), req.rel_eff
+    return jax.vmap(one)(params, plan, gs, obs, p_true, r_true, p_prev)
+
+
 @jax.jit
 def _native_decide(cfg, table, params, plan, gs, obs, p_true, r_true, p_prev, k):
     def one(p, pl, g, o, pt, rt, pp):
-        row = jax.tree.map(lambda x: x[p.install], table)
-        key = jax.random.split(jax.random.fold_in(p.key, 23), P.GRASP_SLOTS)[k]
-        sense = sense_from(o["xmat_ee"], o["site_xpos"], o["xmat_rec"], o["sensordata"], row, p, pt, rt)
-        sense["move_time"] = jnp.linalg.norm(pt - pp) / cfg.speed
+        row, key, sense, _, margin = _native_sense(cfg, table, p, pl, g, o, pt, rt, pp, k)
+        # The physics decided the capture (``o["seated"]``); the table gives its distance to
+        # the boundary, signed by the physics so that the limit state agrees with the outcome.
+        seated = o["seated"]
+        sense["seated"] = seated
+        sense["capture_margin"] = jnp.where(seated, jnp.abs(margin), -jnp.maximum(jnp.abs(margin), MIN_MISS_MARGIN))
         g2, capture = P.grasp_after_move(cfg, p, pl, row, g, sense, key)
         g2 = jax.tree.map(lambda new, old: jnp.where(g.done, old, new), g2, g)
         return g2, capture & ~g.done
@@ -232,12 +273,38 @@ def _native_move(models, datas, active, ps, qs) -> dict:
     return obs
 
 
-def run_grasp_native(cfg, table, params, ap, fields, trace=None):
+def _close_native(closes, rel_eff, geometry: CaptureGeometry) -> np.ndarray:
+    """Close every closing finger pair of the batch with the C engine's contact model.
+
+    Args:
+        closes: (B, 2) bool, the pairs that close now.
+        rel_eff: (B, 2, 3) the offsets they close at, tool frame [m].
+        geometry: Finger and receptacle geometry.
+
+    Returns:
+        (B, 2) bool: seated (False where no pair closes).
+    """
+    closes = np.asarray(closes)
+    seated = np.zeros(closes.shape, bool)
+    if closes.any():
+        offsets = np.asarray(rel_eff)[closes] / bm.C.INCH
+        seated[closes] = close_fingers(offsets, geometry, "mujoco").captured
+    return seated
+
+
+def run_grasp_native(cfg, table, params, ap, fields, geometry: CaptureGeometry | None = None, trace=None):
     """The same grasp sequences with the MuJoCo C engine (one ``MjData`` per episode).
 
     The controller and sensing functions are the same jitted JAX code as the MJX
-    plant's, batched over episodes; the physics substeps run in C.
+    plant's, batched over episodes; the physics substeps run in C, and so does
+    every finger close: the contact model of :mod:`asal_batch.plants.capture` at
+    the offset each pair closes at (the reference the MJX plant's table is
+    measured with).
+
+    Args:
+        geometry: The finger pair and receptacle (default: the paper's).
     """
+    geometry = geometry or CaptureGeometry()
     B = int(np.asarray(params.install).shape[0])
     models, datas = _native_models(fields, B)
     plan, gs, p_prev, r_prev = _native_start(cfg, table, params, ap)
@@ -246,6 +313,8 @@ def run_grasp_native(cfg, table, params, ap, fields, trace=None):
         _, _, p_true, r_true = _native_command(cfg, table, params, plan, gs, k)
         ps, qs = (np.asarray(x) for x in _native_targets(p_prev, r_prev, p_true, r_true))
         obs = _native_move(models, datas, active, ps, qs)
+        closes, rel_eff = _native_request(cfg, table, params, plan, gs, obs, p_true, r_true, p_prev, k)
+        obs["seated"] = _close_native(closes, rel_eff, geometry)
         gs, capture = _native_decide(cfg, table, params, plan, gs, obs, p_true, r_true, p_prev, k)
         if trace is not None:
             trace.append({"obs": obs, "gs": jax.tree.map(np.asarray, gs), "p_true": np.asarray(p_true)})

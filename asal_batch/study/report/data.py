@@ -18,6 +18,7 @@ import numpy as np
 import pandas as pd
 
 from asal_batch import constants as C
+from asal_batch.plants.capture_table import axis_half_widths, boundary_table
 from asal_batch.study.config import load_study
 from asal_batch.study.store import StoreError, load_results, read_manifest
 from asal_batch.study.summary import SCENARIO_ORDER, wilson_interval
@@ -46,6 +47,9 @@ class RunData:
         points: Point index -> the overrides of that point (only points with rows).
         configs: Point index -> its EpisodeConfig (empty when study.toml is unknown).
         notes: What the reader of the report should know about the data.
+        sweep: The study's :class:`~asal_batch.study.sweep.Sweep` (``None`` for a
+            single point or an unknown study): the ranges of a Saltelli design.
+        seed: The study seed (0 when unknown), which also seeds the report's bootstraps.
     """
 
     root: Path
@@ -59,6 +63,8 @@ class RunData:
     points: dict[int, dict]
     configs: dict[int, Any]
     notes: list[str]
+    sweep: Any = None
+    seed: int = 0
 
     @property
     def multi_factor(self) -> bool:
@@ -68,9 +74,14 @@ class RunData:
         return self.method != "grid" or len(self.factors) >= 2
 
     def margin(self, point: int, axis: str) -> float:
-        """The capture margin [in] of ``axis`` at ``point`` (the paper's when unknown)."""
+        """The capture half-width [in] along ``axis`` at ``point``: the smaller of the
+        two signs of the zone the contact physics gives that point's finger and
+        receptacle geometry (the paper's when the point's configuration is unknown)."""
         cfg = self.configs.get(point)
-        return float(getattr(cfg, f"capture_margin_{axis}_in")) if cfg is not None else PAPER_MARGIN_IN[axis]
+        if cfg is None:
+            return PAPER_MARGIN_IN[axis]
+        widths = axis_half_widths(boundary_table(cfg.capture_geometry()))
+        return float(widths["xyz".index(axis)].min())
 
 
 def load_run(results_dir: str | os.PathLike, allow_partial: bool = False) -> RunData:
@@ -132,10 +143,11 @@ def load_run(results_dir: str | os.PathLike, allow_partial: bool = False) -> Run
         name, description = study.name, study.description
     else:
         points = {p: {} for p in present}
-        configs, method, factors, levels = {}, None, [], {}
+        configs, method, factors, levels, sweep = {}, None, [], {}, None
         name, description = str(manifest.get("study", root.name)), ""
     return RunData(root=root, df=df, manifest=manifest, name=name, description=description, method=method,
-                   factors=factors, levels=levels, points=points, configs=configs, notes=notes)
+                   factors=factors, levels=levels, points=points, configs=configs, notes=notes, sweep=sweep,
+                   seed=int(study.seed) if study is not None else 0)
 
 
 def fmt_value(v: Any) -> str:

@@ -35,6 +35,9 @@ CLOSE_ID_FAIL_SOLVED_SHARE = 0.01
 #: EpisodeConfig default level, paper §7), so they are the ones the paper says
 #: saturate the CCD at 5.75 in.
 BRIGHT_FIXED_INTENSITY = config_defaults()["fixed_intensity"]
+#: choice: a capture half-width the physics gives within this share of the paper's
+#: (§3) reproduces it (the contact model's chamfer and friction are choices).
+ZONE_REL_TOL = 0.15
 #: The lens the paper chose for X accuracy (§3), and the one with the wider field of view.
 PAPER_LENS = C.DEFAULT_LENS
 WIDE_LENS = min(C.LENS_FOCAL_MM, key=C.LENS_FOCAL_MM.get)
@@ -159,22 +162,24 @@ def _pose_estimates(c: _Claims) -> None:
 
 
 def _capture_zones(c: _Claims) -> None:
-    """§3: the capture zones (an input of the simulation) and what the errors use of them."""
+    """§3: the capture zones the contact physics gives the points' hardware, and what
+    the errors use of them."""
     run, e = c.run, c.e
-    used = {a: sorted({run.margin(p, a) for p in c.ref}) for a in AXES}
-    same = all(used[a] == [PAPER_MARGIN_IN[a]] for a in AXES)
+    used = {a: sorted({round(run.margin(p, a), 3) for p in c.ref}) for a in AXES}
+    close = all(abs(m - PAPER_MARGIN_IN[a]) <= ZONE_REL_TOL * PAPER_MARGIN_IN[a] for a in AXES for m in used[a])
 
     def zone(a: str) -> str:
         v = used[a]
         if len(v) <= 3:
-            return f"{a.upper()} +/-" + "/".join(f"{m:.4g}" for m in v) + " in"
-        return f"{a.upper()} +/-{v[0]:.4g} to {v[-1]:.4g} in ({len(v)} values)"
+            return f"{a.upper()} +/-" + "/".join(f"{m:.3f}" for m in v) + " in"
+        return f"{a.upper()} +/-{v[0]:.3f} to {v[-1]:.3f} in ({len(v)} values)"
 
-    sim = ", ".join(zone(a) for a in AXES)
+    sim = "contact physics of the fingers and the vee groove (the narrower sign): " + ", ".join(
+        zone(a) for a in AXES)
     c.add("capture zones", "§3",
-          f"X +/-{_MARGIN['x']} in, Y +/-{_MARGIN['y']} in, Z +/-{_MARGIN['z']} in (total, chamfers included)",
-          sim + ("" if run.configs else " (assumed: study unknown)"),
-          "consistent (input)" if same else "differs (input)")
+          f"X +/-{_MARGIN['x']} in, Y +/-{_MARGIN['y']} in, Z +/-{_MARGIN['z']} in (total, chamfers included; "
+          f"read as within {100 * ZONE_REL_TOL:.0f} %)",
+          sim + ("" if run.configs else " (assumed: study unknown)"), _verdict(close))
     required = (f"the pose estimator must provide +/-{_MARGIN['z']} in Z, +/-{_MARGIN['x']} in X, "
                 f"+/-{_MARGIN['y']} in Y for capture")
     if not len(e):
