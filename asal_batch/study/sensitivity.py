@@ -1,11 +1,18 @@
-"""Global sensitivity indices of a sweep, estimated from the study points it ran.
+"""Given-data sensitivity indices over the study points of a sweep (hand-written).
 
-A sweep (:mod:`asal_batch.study.sweep`) gives one row per study point: the factor
-values and point-level outputs such as the success rate. The indices here are
-*given-data* estimates: they use those rows as they are, with no extra runs of
-a designed sampling scheme (Saltelli's or Jansen's estimators would need their
-own pick-freeze points, which a plain LHS, random, Sobol or grid sweep does not
-have).
+:func:`sensitivity_table`: first-order indices over the study points of the grid,
+random, LHS and Sobol sweeps. SALib's estimators are in
+:mod:`asal_batch.study.salib` (Sobol' indices of a ``method = "saltelli"``
+design, given-data indices over the episodes); this module keeps only what
+SALib (>= 1.6) has no counterpart for. The point-level estimator below: a grid's factors may be text or booleans, which
+SALib's given-data estimators (numbers only) cannot take; a grid level must be
+its own class, where SALib cuts equal-count rank classes (2 classes at 12
+points); and a dozen points need the bias correction and permutation chance
+level below, where SALib's bootstrap interval does not tell an effect from
+chance. SALib has no regression coefficients (SRC) either.
+
+The point-level indices are *given-data* estimates: they use the points as they
+are, with no pick-freeze points of a designed scheme (Saltelli's or Jansen's).
 
 First-order index (the correlation ratio, or Pearson's eta squared)::
 
@@ -58,7 +65,11 @@ succeeded in every episode, for example): they are ``NaN`` then, and
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import math
+import re
+import warnings
 from collections.abc import Sequence
 
 import numpy as np

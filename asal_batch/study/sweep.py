@@ -4,8 +4,8 @@ A sweep varies :class:`~asal_batch.episode.EpisodeConfig` fields over several
 *study points*; every point runs the study's installs and episodes::
 
     [sweep]
-    method = "grid"                     # "grid", "random", "lhs" or "sobol"
-    # points = 16                       # random / lhs / sobol only
+    method = "grid"                     # "grid", "random", "lhs", "sobol" or "saltelli"
+    # points = 16                       # random / lhs / sobol: points; saltelli: base sample N
 
     [sweep.factors]
     lighting = ["fixed", "variable"]    # grid: a list of values per factor
@@ -20,6 +20,16 @@ read like nested loops in file order). The sampled methods draw ``points`` point
 in the box of the ranges: ``random`` uniformly (numpy), ``lhs`` a Latin hypercube
 and ``sobol`` a scrambled Sobol sequence (both :mod:`scipy.stats.qmc`), all seeded
 with the study seed so a study file always expands to the same points.
+
+``saltelli`` is the design of variance-based (Sobol') sensitivity analysis:
+:func:`SALib.sample.sobol.sample` with second-order indices, seeded with the study
+seed. ``points`` is its base sample ``N``, and the study runs ``N * (2D + 2)``
+points for ``D`` factors, in SALib's order (per base row: ``A``, the ``D`` rows
+``AB_i``, the ``D`` rows ``BA_i``, ``B``), which
+:func:`asal_batch.study.salib.saltelli_indices` (``SALib.analyze.sobol``)
+needs unchanged; ``asal-batch report`` shows the indices. ``N`` should be a power of
+two, as for SALib (through :class:`scipy.stats.qmc.Sobol`), which only warns
+otherwise: so does :func:`parse_sweep` (:class:`SweepWarning`).
 
 Everything is checked by :func:`parse_sweep` while the study file is loaded, before
 anything compiles: unknown factors, empty lists, ranges with ``low >= high``, values
@@ -51,13 +61,20 @@ from asal_batch.study.schema import (
 )
 
 #: Sweep methods: ``grid`` takes value lists, the others ``{ low, high }`` ranges.
-METHODS = ("grid", "random", "lhs", "sobol")
-SAMPLED = ("random", "lhs", "sobol")
+METHODS = ("grid", "random", "lhs", "sobol", "saltelli")
+SAMPLED = ("random", "lhs", "sobol", "saltelli")
 #: Keys of the ``[sweep]`` table.
 SWEEP_KEYS = ("method", "points", "factors")
 #: Most study points one sweep may expand to: a typo such as ``points = 100000``
 #: (or a grid of five 20-value factors) should fail here, not after a day of running.
 MAX_POINTS = 10000
+#: Fewest base samples of a Saltelli design: its bootstrap confidence intervals need
+#: two rows to resample (indices worth reading need 16 or more).
+MIN_SALTELLI_BASE = 2
+
+
+class SweepWarning(UserWarning):
+    """A ``[sweep]`` table that runs but is not what its method recommends."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,7 +83,8 @@ class Sweep:
 
     Attributes:
         method: One of :data:`METHODS`.
-        points: Number of sampled points (``None`` for a grid).
+        points: Number of sampled points, for ``saltelli`` the base sample ``N``
+            (``None`` for a grid).
         factors: ``(field, values)`` in file order: for a grid ``values`` is the
             tuple of values, for the sampled methods the ``(low, high)`` pair.
     """
@@ -74,6 +92,26 @@ class Sweep:
     method: str
     points: int | None
     factors: tuple[tuple[str, tuple], ...]
+
+    @property
+    def n_points(self) -> int:
+        """The number of study points: counted, not expanded (a grid may have 10**8)."""
+        if self.method == "grid":
+            return math.prod(len(v) for _, v in self.factors)
+        if self.method == "saltelli":
+            return self.points * (2 * len(self.factors) + 2)
+        return self.points
+
+    def salib_problem(self) -> dict:
+        """The SALib problem of a sampled sweep: ``num_vars``, ``names`` and ``bounds``.
+
+        Raises:
+            ValueError: For a grid, which has value lists, not ranges.
+        """
+        if self.method == "grid":
+            raise ValueError("a grid sweep has value lists, not the ranges of a SALib problem")
+        return {"num_vars": len(self.factors), "names": [name for name, _ in self.factors],
+                "bounds": [[float(lo), float(hi)] for _, (lo, hi) in self.factors]}
 
     def to_toml(self) -> list[str]:
         """The lines of the ``[sweep]`` table (see :meth:`Study.to_toml`)."""
@@ -119,12 +157,26 @@ def parse_sweep(raw: Any, base: EpisodeConfig, seed: int, where: str) -> Sweep:
         else:
             factors.append((name, _range_ends(name, spec, types[name], method, fail)))
     sweep = Sweep(method=method, points=points if method != "grid" else None, factors=tuple(factors))
-    # Counted, not expanded: a grid of eight 10-value factors has 10**8 points.
-    n = math.prod(len(v) for _, v in sweep.factors) if method == "grid" else points
+    n = sweep.n_points
     if n > MAX_POINTS:
+        if method == "saltelli":
+            fail(f"points = {points} with {len(factors)} factors expands to {n} study points "
+                 f"(points x (2 x factors + 2)), more than {MAX_POINTS}; reduce points or the factors")
         fail(f"expands to {n} points, more than {MAX_POINTS}; reduce the factor lists")
+    if method == "saltelli":
+        _check_saltelli(sweep, where)
     _check_points(sweep, base, seed, fail)
     return sweep
+
+
+def _check_saltelli(sweep: Sweep, where: str) -> None:
+    """Warn, as SALib does, when the base sample is not a power of two."""
+    n = sweep.points
+    if n & (n - 1):
+        lo = 1 << (n.bit_length() - 1)
+        warnings.warn(f"{where}: [sweep] points = {n} is not a power of two: the Sobol' base sample of "
+                      f"method = \"saltelli\" keeps its balance properties only at powers of two "
+                      f"(SALib warns likewise); choose {lo} or {2 * lo}", SweepWarning, stacklevel=2)
 
 
 def _check_table(raw: Any, fail) -> tuple[str, Any, dict]:
@@ -144,10 +196,17 @@ def _check_table(raw: Any, fail) -> tuple[str, Any, dict]:
             fail(f"points = {show(points)} is only for the sampled methods ({', '.join(SAMPLED)}); "
                  "a grid runs every combination of the factor lists")
     else:
+        if points is None and method == "saltelli":
+            fail("points is missing: method = 'saltelli' needs its base sample N, e.g. points = 16 "
+                 "(the study runs N x (2 x factors + 2) points)")
         if points is None:
             fail(f"points is missing: method = {method!r} needs the number of points to draw, e.g. points = 16")
         if isinstance(points, bool) or not isinstance(points, int) or not 1 <= points <= MAX_POINTS:
             fail(f"points = {show(points)} must be an integer from 1 to {MAX_POINTS}")
+        if method == "saltelli" and points < MIN_SALTELLI_BASE:
+            fail(f"points = {points} is the base sample N of method = \"saltelli\" (the study runs "
+                 f"N x (2 x factors + 2) points) and must be at least {MIN_SALTELLI_BASE}; "
+                 "a power of two such as 16 or 32 is recommended")
     factors_raw = raw.get("factors")
     if not isinstance(factors_raw, dict) or not factors_raw:
         fail("needs a [sweep.factors] table with at least one EpisodeConfig field, "
@@ -220,7 +279,9 @@ def _raw_points(sweep: Sweep, seed: int) -> list[dict]:
     if sweep.method == "grid":
         return [dict(zip(names, combo)) for combo in itertools.product(*(v for _, v in sweep.factors))]
     d, n = len(names), sweep.points
-    if sweep.method == "random":
+    if sweep.method == "saltelli":
+        unit = _saltelli_unit(sweep, seed)
+    elif sweep.method == "random":
         unit = np.random.default_rng(seed).random((n, d))
     else:
         from scipy.stats import qmc
@@ -244,6 +305,25 @@ def _raw_points(sweep: Sweep, seed: int) -> list[dict]:
             point[name] = int(min(max(round(v), low), high)) if types[name] is int else float(v)
         out.append(point)
     return out
+
+
+def _saltelli_unit(sweep: Sweep, seed: int) -> np.ndarray:
+    """SALib's Saltelli design of the sweep, mapped back to the unit cube.
+
+    SALib scales to the bounds itself; the design is mapped back so that every
+    method shares the one rounding of integer fields in :func:`_raw_points`.
+    """
+    # Imported here: SALib is needed only by studies of this method.
+    from SALib.sample import sobol as salib_sobol
+
+    problem = sweep.salib_problem()
+    with warnings.catch_warnings():
+        # A base sample that is not a power of two was warned about once by
+        # parse_sweep; scipy would repeat it on every expansion of the study.
+        warnings.simplefilter("ignore", UserWarning)
+        x = salib_sobol.sample(problem, sweep.points, calc_second_order=True, scramble=True, seed=seed)
+    bounds = np.asarray(problem["bounds"], float)
+    return np.clip((x - bounds[:, 0]) / (bounds[:, 1] - bounds[:, 0]), 0.0, 1.0)
 
 
 def expand_points(study) -> list[dict]:

@@ -7,15 +7,17 @@ A run (``asal-batch run STUDY.toml --out DIR``) leaves its outcome table in DIR;
     tables/<name>.csv, .md    # success per point (95 % Wilson intervals), per point and
                               # scenario, per install, failure causes, interventions, robot
                               # time, capture-margin consumption, whole truss, paper
-                              # comparison, sensitivity indices
+                              # comparison, sensitivity indices (Sobol' indices of a
+                              # saltelli sweep), the drawn inputs that drive the outcome
     figures/<name>.png|svg    # success against each swept factor, heatmaps of two-factor
                               # grids, capture errors against the capture zones, success
-                              # per scenario, whole truss, sensitivity indices
+                              # per scenario, whole truss, sensitivity indices, drivers
 
 Rates and intervals come from :mod:`asal_batch.study.summary` (the same numbers
 ``summary.md`` prints), computed per study point; sweep factors and each point's
 configuration from the resolved ``study.toml`` beside the results; sensitivity
-indices from :mod:`asal_batch.study.sensitivity`.
+indices from :mod:`asal_batch.study.sensitivity` (SALib's for a ``saltelli`` sweep
+and for the drawn inputs over the episodes; see ``docs/sensitivity.md``).
 
 The modules, one concern each: ``data`` (the results directory read, the capture
 errors), ``tables`` (every table and its Markdown view), ``paper`` (the paper

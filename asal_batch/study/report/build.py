@@ -11,7 +11,7 @@ from pathlib import Path
 
 from asal_batch.study.report.data import CAPTURE_PERCENTILE, PAPER_MARGIN_IN, RunData, load_run, point_label
 from asal_batch.study.report.figures import report_figures
-from asal_batch.study.report.tables import N_WEAKEST, report_tables, table_views
+from asal_batch.study.report.tables import N_DRIVERS, N_WEAKEST, report_tables, table_views
 from asal_batch.tables import markdown_table
 
 #: Figure formats ``--format`` accepts.
@@ -29,6 +29,9 @@ _TITLES = {
     "installs": "Weakest installs",
     "paper_comparison": "Comparison with the paper",
     "sensitivity": "Sensitivity indices",
+    "sobol": "Sobol' indices (Saltelli design)",
+    "sobol_second_order": "Second-order Sobol' indices",
+    "episode_drivers": "What drives the episode outcome: the drawn inputs",
 }
 
 
@@ -61,6 +64,29 @@ _EXPLAIN = {
                    "First-order indices leave out interactions (a factor that acts only together with "
                    "another): 1 - sum of S1 is the share left to interactions and noise "
                    "(`asal_batch.study.sensitivity`).",
+    "sobol": "Variance-based indices of point-level outputs from the Saltelli design of the sweep "
+             "(`SALib.analyze.sobol`): S1 is the share of the output's variance over the points that a factor "
+             "explains alone, ST the share it takes part in (alone and with the others); ± is the half-width of "
+             "the 95 % bootstrap interval. Each point's value is a mean over its own episodes, and that sampling "
+             "noise acts like one more input: `noise_share` estimates its share of the variance, which every "
+             "factor's ST includes even when the factor does nothing (and which sum(S1) leaves out). A factor "
+             "matters when its ST stands clearly above `noise_share`; ST - S1 well above it means interactions. "
+             "Indices may come out slightly negative or above 1 with few base samples: the interval says how far "
+             "to trust them (`asal_batch.study.salib.saltelli_indices`).",
+    "sobol_second_order": "S2: the share of the variance that two factors explain together beyond their own S1 "
+                          "(`SALib.analyze.sobol`); ± is the half-width of the 95 % bootstrap interval. With a "
+                          "few base samples these intervals are wide; trust an S2 only where it excludes 0.",
+    "episode_drivers": "Which random inputs of the episodes (the drawn parameters `p_*` of the outcome table, "
+                       "and counts of failed lamps and loose masks, wherever they vary; "
+                       "`asal_batch.study.salib.drawn_inputs`) move the episode outcome: `limit_state` "
+                       "when the outcome table has it (>= 0 success, < 0 failure: the inputs that bring episodes "
+                       "nearest to failure), else success as 0/1. Given-data indices of SALib over the "
+                       "episodes, pooled over the points: delta (Borgonovo's moment-independent measure) ranks "
+                       "a continuous outcome, S1 (first-order, equal-count classes) a 0/1 one; rbd_fast_S1 and "
+                       "pawn_median are cross-checks. A dummy input of independent noise shows the chance "
+                       "level: `above_dummy` means the input's 95 % interval lies wholly above the dummy's. "
+                       f"The {N_DRIVERS} best-ranked inputs are listed; `tables/episode_drivers.csv` has all "
+                       "(`asal_batch.study.salib.episode_indices`).",
 }
 
 

@@ -4,7 +4,8 @@ A Figure renders through the Agg canvas without pyplot, so the report changes no
 global matplotlib state and needs no display. :func:`report_figures` lists the
 figures a run gets: success against each swept factor, heatmaps of two-factor
 grids, success per scenario, capture errors against the capture zones, the whole
-truss, and the sensitivity indices.
+truss, the sensitivity indices (binned, or SALib's Sobol' indices of a Saltelli
+design) and the drawn inputs that drive the episode outcome.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from typing import Callable
 import numpy as np
 import pandas as pd
 
+from asal_batch.study import salib
 from asal_batch.study import sensitivity as sens
 from asal_batch.study.report.data import (
     AXES,
@@ -29,6 +31,7 @@ from asal_batch.study.report.data import (
     point_label,
     pooled_success,
 )
+from asal_batch.study.report.tables import N_DRIVERS
 from asal_batch.study.summary import TRUSS_INSTALLS
 
 #: Most series (or bars per group) in one figure before the points are pooled instead.
@@ -37,6 +40,8 @@ MAX_SERIES = 8
 MAX_HEATMAPS = 10
 #: Most outputs drawn in the sensitivity chart (the table has them all).
 MAX_SENSITIVITY_PANELS = 6
+#: Range of the Sobol' index axis: indices belong to [0, 1], their intervals may run past it.
+SOBOL_YLIM = (-0.5, 1.5)
 
 
 def report_figures(run: RunData, tables: dict[str, pd.DataFrame]) -> list[tuple[str, str, Callable]]:
@@ -71,6 +76,10 @@ def report_figures(run: RunData, tables: dict[str, pd.DataFrame]) -> list[tuple[
         figs.append(("truss", "truss_success", lambda p: _fig_truss(run, tables["truss"], p)))
     if "sensitivity" in tables:
         figs.append(("sensitivity", "sensitivity", lambda p: _fig_sensitivity(tables["sensitivity"], p)))
+    if "sobol" in tables:
+        figs.append(("sobol", "sobol_indices", lambda p: _fig_sobol(tables["sobol"], p)))
+    if "episode_drivers" in tables:
+        figs.append(("episode_drivers", "episode_drivers", lambda p: _fig_drivers(tables["episode_drivers"], p)))
     return figs
 
 
@@ -285,5 +294,68 @@ def _fig_sensitivity(table: pd.DataFrame, path: Path) -> bool:
         ax.set_visible(False)
     axes[0].legend(fontsize=6)
     fig.suptitle("first-order sensitivity indices from the study points", fontsize=10)
+    fig.savefig(path)
+    return True
+
+
+def _fig_sobol(table: pd.DataFrame, path: Path) -> bool:
+    def drawn(g):
+        # SALib returns zeros where its A and B rows are constant (the note says so): nothing to draw.
+        v = g[["S1", "ST", "S1_conf", "ST_conf"]].to_numpy(float)
+        return np.isfinite(v).any() and np.nanmax(np.abs(v)) > 0
+
+    outs = [o for o, g in table.groupby("output", sort=False) if drawn(g)][:MAX_SENSITIVITY_PANELS]
+    if not outs:
+        return False
+    ncol = min(3, len(outs))
+    nrow = math.ceil(len(outs) / ncol)
+    fig = _figure(4.2 * ncol, 3.4 * nrow)
+    axes = np.atleast_1d(fig.subplots(nrow, ncol)).ravel()
+    for ax, out in zip(axes, outs):
+        g = table[table["output"] == out]
+        x = np.arange(len(g))
+        ax.bar(x - 0.2, g["S1"], width=0.4, yerr=g["S1_conf"], capsize=3, label="S1 (first order)")
+        ax.bar(x + 0.2, g["ST"], width=0.4, yerr=g["ST_conf"], capsize=3, label="ST (total)")
+        share = g["noise_share"].iloc[0]
+        if math.isfinite(share):
+            ax.axhline(share, color="k", linestyle="--", linewidth=0.8, label="episode noise share")
+        ax.axhline(0.0, color="0.3", linewidth=0.6)
+        ax.set_xticks(x, g["factor"], rotation=20, ha="right", fontsize=7)
+        # Indices live in [0, 1]; a few base samples scatter them (and their intervals)
+        # far beyond, which would squash the readable ones: the axis is clipped.
+        lo, hi = SOBOL_YLIM
+        ends = np.r_[g["S1"] - g["S1_conf"], g["ST"] - g["ST_conf"], g["S1"] + g["S1_conf"], g["ST"] + g["ST_conf"]]
+        clipped = bool(np.any(ends[np.isfinite(ends)] < lo) or np.any(ends[np.isfinite(ends)] > hi))
+        ax.set_ylim(max(lo, min(-0.05, np.nanmin(ends))), min(hi, max(1.05, np.nanmax(ends))))
+        ax.set_title(out + (" (axis clipped)" if clipped else ""), fontsize=9)
+        ax.grid(alpha=0.3, axis="y")
+    for ax in axes[len(outs):]:
+        ax.set_visible(False)
+    axes[0].legend(fontsize=6)
+    fig.suptitle("Sobol' indices of the Saltelli design (SALib), 95 % bootstrap intervals", fontsize=10)
+    fig.savefig(path)
+    return True
+
+
+def _fig_drivers(table: pd.DataFrame, path: Path) -> bool:
+    dummy = table[table["input"] == salib.DUMMY]
+    g = table[table["index"].notna()].head(N_DRIVERS)
+    if not len(g):
+        return False
+    if len(dummy) and not (g["input"] == salib.DUMMY).any():
+        g = pd.concat([g, dummy])
+    y = np.arange(len(g))[::-1]
+    fig = _figure(6.4, 1.2 + 0.28 * len(g))
+    ax = fig.add_subplot()
+    colors = ["0.6" if name == salib.DUMMY else "C0" for name in g["input"]]
+    ax.barh(y, g["index"], xerr=g["index_conf"], color=colors, capsize=2)
+    if len(dummy) and math.isfinite(float(dummy["index"].iloc[0])):
+        top = float(dummy["index"].iloc[0] + dummy["index_conf"].iloc[0])
+        ax.axvline(top, color="k", linestyle="--", linewidth=0.8, label="dummy's upper 95 % bound")
+        ax.legend(fontsize=7, loc="lower right")
+    ax.set_yticks(y, g["input"], fontsize=7)
+    ax.set_xlabel(f"{g['ranked_by'].iloc[0]} of {g['output'].iloc[0]} (SALib, 95 % bootstrap interval)")
+    ax.set_title("drawn inputs that drive the episode outcome (all episodes)", fontsize=10)
+    ax.grid(alpha=0.3, axis="x")
     fig.savefig(path)
     return True

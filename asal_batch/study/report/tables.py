@@ -3,9 +3,12 @@
 :func:`report_tables` computes every table per study point from the outcome table
 (the rates and intervals of :mod:`asal_batch.study.summary`), the capture errors
 (:func:`~asal_batch.study.report.data.capture_errors`), the paper comparison
-(:mod:`asal_batch.study.report.paper`) and, for multi-factor sweeps, the
-sensitivity indices (:mod:`asal_batch.study.sensitivity`). :func:`table_views`
-picks the columns and digits of each table's Markdown view.
+(:mod:`asal_batch.study.report.paper`) and the sensitivity indices
+(:mod:`asal_batch.study.sensitivity`): SALib's Sobol' indices for a
+``method = "saltelli"`` sweep, the binned given-data indices for other multi-factor
+sweeps, and SALib's given-data indices of the drawn inputs over the episodes
+whenever the episode table has them. :func:`table_views` picks the columns and
+digits of each table's Markdown view.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import math
 import numpy as np
 import pandas as pd
 
+from asal_batch.study import salib
 from asal_batch.study import sensitivity as sens
 from asal_batch.study.report.data import (
     AXES,
@@ -31,8 +35,18 @@ from asal_batch.study.summary import INTERVENTIONS, summary_tables
 #: Installs listed in report.md as the weakest (the CSV lists all).
 N_WEAKEST = 10
 #: Point-level outputs whose sensitivity to the factors is estimated.
-SENSITIVITY_OUTPUTS = ("success_pct", "interventions_per_episode", "robot_time_mean_s",
+SENSITIVITY_OUTPUTS = ("success_pct", "limit_state_mean", "interventions_per_episode", "robot_time_mean_s",
                        "max_err_x_in", "max_err_y_in", "max_err_z_in", "p997_err_y_over_margin")
+#: Point-level outputs that are means over the point's episodes: output -> the
+#: per-episode values (from the outcome table) it averages, for its sampling noise.
+_EPISODE_MEANS = {
+    "success_pct": lambda df: 100.0 * df["success"].astype(float),
+    "limit_state_mean": lambda df: df[salib.LIMIT_STATE].astype(float),
+    "interventions_per_episode": lambda df: sum(df[f"interventions_{k}"].astype(float) for k in INTERVENTIONS),
+    "robot_time_mean_s": lambda df: df["robot_time_s"].astype(float),
+}
+#: Drawn inputs listed in report.md (the CSV lists all).
+N_DRIVERS = 15
 #: Columns counted in whole numbers.
 _COUNTS = ("installs", "episodes", "successes")
 _MARGIN_COLUMNS = ["point", "scenario", "axis", "captures", "margin_in", "paper_margin_in", "mean_abs_err_in",
@@ -54,7 +68,13 @@ def report_tables(run: RunData) -> dict[str, pd.DataFrame]:
         cause: count, share of episodes %, description), ``interventions`` and
         ``robot_time`` (per point and scenario), ``capture_margins`` (per point,
         scenario and axis), ``truss`` (per point, only when every install of the
-        truss ran), ``paper_comparison``, and ``sensitivity`` (multi-factor sweeps only).
+        truss ran), ``paper_comparison``; ``sobol`` and ``sobol_second_order``
+        (:func:`~asal_batch.study.salib.saltelli_indices`, a complete
+        ``saltelli`` sweep) or ``sensitivity`` (other multi-factor sweeps); and
+        ``episode_drivers`` (:func:`~asal_batch.study.salib.episode_indices`,
+        when the outcome table has drawn inputs and the outcome varies). An
+        incomplete Saltelli design, or too few episodes to rank the drawn inputs,
+        gets a note in ``run.notes`` instead.
 
     Raises:
         ValueError: When the outcome table lacks a column the summary needs.
@@ -82,11 +102,45 @@ def report_tables(run: RunData) -> dict[str, pd.DataFrame]:
     if rows["truss"]:
         tables["truss"] = with_factors(run, pd.DataFrame(rows["truss"]))
     tables["paper_comparison"] = paper_comparison(run, errs)
-    if run.multi_factor and len(points) >= 3:
-        outputs = [o for o in SENSITIVITY_OUTPUTS if o in points.columns]
+    outputs = [o for o in SENSITIVITY_OUTPUTS if o in points.columns]
+    if run.method == "saltelli" and run.sweep is not None:
+        if len(points) == run.sweep.n_points:
+            tables["sobol"], tables["sobol_second_order"] = salib.saltelli_indices(
+                points, run.sweep.salib_problem(), outputs, noise_var=_noise_variances(run.df, outputs),
+                seed=run.seed)
+        else:
+            run.notes.append(f"The Saltelli design is incomplete ({len(points)} of {run.sweep.n_points} points "
+                             "ran): its Sobol' indices need every point and are left out.")
+    elif run.multi_factor and len(points) >= 3:
         # Grid levels are the classes: each level's mean is then exactly E[Y | X_i = level].
         tables["sensitivity"] = sens.sensitivity_table(points, run.factors, outputs, discrete=list(run.levels))
+    inputs = salib.drawn_inputs(run.df)
+    if inputs and len(run.df) < salib.MIN_EPISODES:
+        run.notes.append(f"The drawn inputs are not ranked: their given-data indices need at least "
+                         f"{salib.MIN_EPISODES} episodes, and the run has {len(run.df)}.")
+    elif inputs:
+        drivers = salib.episode_indices(run.df, inputs, salib.episode_output(run.df), seed=run.seed)
+        if len(drivers):
+            tables["episode_drivers"] = drivers
     return tables
+
+
+def _noise_variances(df: pd.DataFrame, outputs) -> dict[str, float]:
+    """Per point-level mean, the variance of its estimate from the episodes alone.
+
+    The variance of the mean of a point's episodes is their variance over their
+    number; averaged over the points it is the sampling noise that every row of a
+    Saltelli design carries (:func:`~asal_batch.study.salib.saltelli_indices`).
+    """
+    out = {}
+    for name in outputs:
+        if name not in _EPISODE_MEANS:
+            continue
+        g = _EPISODE_MEANS[name](df).groupby(df["point"])
+        v = (g.var(ddof=1) / g.count()).dropna()
+        if len(v):
+            out[name] = float(v.mean())
+    return out
 
 
 def _per_point_rows(run: RunData, errs: pd.DataFrame) -> dict[str, list]:
@@ -102,6 +156,8 @@ def _per_point_rows(run: RunData, errs: pd.DataFrame) -> dict[str, list]:
         t = summary_tables(df[df["point"] == p].reset_index(drop=True))
         o = t["outcomes"]
         row = {"point": p, **o.loc["all"].to_dict()}
+        if salib.LIMIT_STATE in df.columns:
+            row["limit_state_mean"] = float(pd.to_numeric(df.loc[df["point"] == p, salib.LIMIT_STATE]).mean())
         e = errs[errs["point"] == p]
         for a in AXES:
             m = run.margin(p, a)
@@ -219,4 +275,30 @@ def table_views(run: RunData, t: dict[str, pd.DataFrame]) -> dict[str, tuple[pd.
     if "sensitivity" in t:
         views["sensitivity"] = (t["sensitivity"], {"S1": 3, "S1_raw": 3, "S1_chance95": 3, "p_value": 3, "SRC": 3, "SRC2": 3,
                                                    "R2": 3})
+    if "sobol" in t:
+        so = t["sobol"]
+        views["sobol"] = (pd.DataFrame({"output": so["output"], "factor": so["factor"],
+                                        "S1 ± 95 %": _pm(so["S1"], so["S1_conf"]),
+                                        "ST ± 95 %": _pm(so["ST"], so["ST_conf"]),
+                                        "noise_share": so["noise_share"], "note": so["note"]}), {"noise_share": 3})
+        s2 = t["sobol_second_order"]
+        views["sobol_second_order"] = (pd.DataFrame({"output": s2["output"], "factor_1": s2["factor_1"],
+                                                     "factor_2": s2["factor_2"],
+                                                     "S2 ± 95 %": _pm(s2["S2"], s2["S2_conf"])}), {})
+    if "episode_drivers" in t:
+        d = t["episode_drivers"]
+        # The dummy is the yardstick: it stays in the view wherever it ranks.
+        shown = d[(d["rank"] <= N_DRIVERS) | (d["input"] == salib.DUMMY)]
+        views["episode_drivers"] = (pd.DataFrame({
+            "rank": shown["rank"], "input": shown["input"], "ranked_by": shown["ranked_by"],
+            "index ± 95 %": _pm(shown["index"], shown["index_conf"]), "above_dummy": shown["above_dummy"],
+            "S1 ± 95 %": _pm(shown["S1"], shown["S1_conf"]),
+            "rbd_fast_S1 ± 95 %": _pm(shown["rbd_fast_S1"], shown["rbd_fast_S1_conf"]),
+            "pawn_median": shown["pawn_median"]}), {"pawn_median": 3})
     return views
+
+
+def _pm(value, conf) -> list[str]:
+    """``"0.412 ± 0.031"`` per row (``"n/a"`` where the index is undefined)."""
+    return [f"{v:.3f} ± {c:.3f}" if math.isfinite(v) and math.isfinite(c) else "n/a"
+            for v, c in zip(np.asarray(value, float), np.asarray(conf, float))]
