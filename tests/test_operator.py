@@ -16,6 +16,7 @@ from asal_batch import constants as C
 from asal_batch.episode import EpisodeConfig
 from asal_batch.guidance import operator as O
 from asal_batch.guidance import supervisor as S
+from asal_batch.plants.capture_table import capture_margin
 from asal_batch.sensing import camera as cam_model
 
 IN = C.INCH
@@ -69,15 +70,18 @@ def _assist(residual_in, success, u=0.5, seed=0):
     params = SimpleNamespace(operator_u=jnp.full(8, u))
     rel = jnp.array([[0.0, 0.0, 0.0], [0.0, 0.0, 2.0 * IN]])
     closing = jnp.array([False, True])
-    absent = closing & ~S.crossfire(rel)
+    absent = closing & ~S.crossfire(cfg, rel)
     ok, assisted, residual = O.manual_assist(cfg, params, jnp.asarray(3), absent, jax.random.PRNGKey(seed))
-    return S.verify_capture(cfg, rel, closing, absent, ok, assisted, residual), residual
+    rel_eff = jnp.where(assisted[:, None], residual, rel)
+    # The plant's close at that offset: the contact physics' zone (the MJX plant's table).
+    seated = capture_margin(cfg.capture_radius, rel_eff) >= 0
+    return S.verify_capture(cfg, closing, absent, ok, seated, rel_eff), residual
 
 
 def test_assistance_leaves_a_residual_the_capture_zone_judges():
     (capture, missed, abort, _), _ = _assist(0.0, 1.0)
     assert bool(capture[1]) and not bool(missed[1]) and not bool(abort)
-    # A residual far beyond the +/-0.25 in Y margin: the repositioned fingers miss.
+    # A residual far beyond the +/-0.25 in Y zone: the repositioned fingers miss.
     (capture, missed, abort, _), residual = _assist(5.0, 1.0)
     assert not bool(capture[1]) and bool(missed[1]) and not bool(abort)
     assert float(jnp.abs(residual[1]).max()) > 0.25 * IN
