@@ -8,6 +8,11 @@ under one ``jax.jit`` and any episode replays alone.
 Frames: everything is expressed in the *install frame*, the strut's nominal goal
 tool frame (:meth:`asal_batch.truss.geometry.Truss.insertion_frame`).
 
+Every episode-level draw is also one coordinate of a latent vector ``u ~ N(0, I)``
+(:mod:`asal_batch.latent`): :func:`sample_episode` is
+:func:`sample_episode_from_latent` of :func:`latent_from_key`, so rare-event
+samplers can propose and weight episodes while a seed still gives the same table.
+
 :class:`EpisodeConfig` holds the distributions. Its defaults are the paper's
 laboratory: each field says ``paper §N`` or ``choice`` (with the reason) in its
 comment. It is static configuration (hashable, closed over by ``jit``), never
@@ -25,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from asal_batch import constants as C
+from asal_batch import latent
 from asal_batch.plants.capture import CaptureGeometry
 from asal_batch.plants.capture_table import boundary_table
 from asal_batch.sensing import fabrication_terms
@@ -455,13 +461,119 @@ def episode_key(seed: int, point: int, episode: int):
     return jax.random.fold_in(k, episode)
 
 
+def episode_keys(seed: int, point: int, episodes):
+    """The keys of a batch of episodes (:func:`episode_key` of each index, vmapped)."""
+    base = jax.random.fold_in(jax.random.PRNGKey(seed), point)
+    return jax.vmap(lambda e: jax.random.fold_in(base, e))(jnp.asarray(episodes, jnp.int32))
+
+
 #: fold_in constants of the lamp and mask draws: new keys, so every earlier draw stays
 #: as it was; large, so that they replay no ``split(key, n)[i]``.
 _LAMP_STREAM = 0x6C616D70
 _MASK_STREAM = 0x6D61736B
 
 
-def _lamps_and_masks(cfg, key, has_rec):
+def _keyed_draws(key, n_struts: int) -> dict:
+    """The episode's keyed draws, by latent block (:mod:`asal_batch.latent`).
+
+    These are the keys and shapes the sampler has always drawn from, so a seed
+    gives the episodes it gave before the latent layout: ``"normal"`` blocks as
+    unit normals (their sigma is applied later), ``"uniform"`` blocks as the
+    ``[0, 1)`` floats ``jax.random.uniform`` scales to its range.
+
+    Args:
+        key: The episode key (:func:`episode_key`).
+        n_struts: Struts of the truss.
+
+    Returns:
+        ``{block name: draws of the block's shape}``.
+    """
+    ks = jax.random.split(key, 13)
+    normal, uniform = jax.random.normal, jax.random.uniform
+    k_hit, k_size, k_dir = jax.random.split(jax.random.fold_in(key, _MASK_STREAM), 3)
+    n_feat = C.ROBOT_FIELD_FEATURES
+    # ks[5] drew the removed every-target mask shift: unused, so that the others stay.
+    return {
+        "receptacle_misalign": normal(ks[1], (2, 3)),
+        "base_position": normal(ks[2], (3,)),
+        "receptacle_axis": normal(ks[3], (2, 2)),
+        "dot_position": normal(ks[4], (2, len(C.TARGET_DOTS_IN), 2)),
+        "lamp": uniform(jax.random.fold_in(key, _LAMP_STREAM), (2, C.LIGHTS_PER_HOUSING)),
+        # uniform(k, minval=a, maxval=b) is a + (b - a) * uniform(k): the same [0, 1) floats.
+        "mask_hit": uniform(k_hit, (2,)),
+        "mask_size": uniform(k_size, (2,)),
+        "mask_direction": uniform(k_dir, (2,)),
+        "robot_bias": normal(ks[6], (3,)),
+        "robot_bias_rot": normal(ks[7], (3,)),
+        "vap_arrival": normal(ks[8], (3,)),
+        "vap_arrival_rot": normal(ks[12], (3,)),
+        "camera_mount": normal(ks[9], (2, 3)),
+        "camera_mount_rot": normal(ks[10], (2, 3)),
+        "ee_roll_stiffness": normal(ks[11], ()),
+        "operator": uniform(jax.random.fold_in(key, 101), (8,)),
+        # The robot error field came later: new keys, so the draws above stayed as they were.
+        "robot_field_freq": normal(jax.random.fold_in(key, 1831), (n_feat, 3)),
+        "robot_field_phase": uniform(jax.random.fold_in(key, 1832), (n_feat,)),
+        "robot_field_amp": normal(jax.random.fold_in(key, 1833), (n_feat, 3)),
+        "strut_length": normal(ks[0], (n_struts,)),
+    }
+
+
+def latent_from_key(table, key):
+    """The latent vector of an episode's keyed draws (:mod:`asal_batch.latent`).
+
+    Normal draws are the unit normals the keyed sampler scales by their sigma;
+    uniform draws go through the normal quantile, ``u = Phi^-1(x)``
+    (:func:`asal_batch.latent.normal_from_uniform`: clipped away from 0 and 1, and
+    exact, so that ``Phi(u)`` gives ``x`` back bit for bit).
+    ``sample_episode_from_latent(cfg, table, latent_from_key(table, key), key, ...)``
+    is :func:`sample_episode`: the seeded episodes are ``u ~ N(0, I)``.
+
+    Args:
+        table: :class:`InstallTable` (JAX or numpy arrays; only the strut count is read).
+        key: The episode key (:func:`episode_key`).
+
+    Returns:
+        ``(latent_dim(n_struts),)`` float32 standard normals.
+    """
+    n_struts = table.influence.shape[-1]
+    draws = _keyed_draws(key, n_struts)
+    uniform = [b for b in latent.layout(n_struts) if b.kind == "uniform"]
+    # All uniforms through one quantile call: one copy of its search in the compiled sampler.
+    z = latent.normal_from_uniform(jnp.concatenate([jnp.reshape(draws[b.name], (b.size,)) for b in uniform]))
+    draws.update(_split(z, uniform))
+    return latent.pack(draws, n_struts, xp=jnp).astype(jnp.float32)
+
+
+def _split(flat, blocks) -> dict:
+    """``{name: its part of flat}``: the blocks' coordinates laid end to end, in their shapes."""
+    stops = np.cumsum([b.size for b in blocks])
+    return {b.name: flat[stop - b.size:stop].reshape(b.shape) for b, stop in zip(blocks, stops)}
+
+
+def latent_batch(table, seed: int, point: int, episodes):
+    """The latent vectors of a batch of seeded episodes, ``(n, d)`` (:func:`latent_from_key`
+    of each :func:`episode_keys` key): where a rare-event method can start from the
+    same episodes a plain study runs."""
+    return jax.vmap(lambda k: latent_from_key(table, k))(episode_keys(seed, point, episodes))
+
+
+def _latent_draws(u, n_struts: int) -> dict:
+    """The draws a latent vector stands for, by block: ``"normal"`` blocks as they are
+    (unit normals), ``"uniform"`` blocks as ``Phi(u)`` (:func:`asal_batch.latent.uniform_from_normal`)
+    mapped to ``[low, high)`` the way ``jax.random.uniform`` maps its floats."""
+    lay = latent.layout(n_struts)
+    draws = {b.name: latent.block(u, b.name) for b in lay}
+    uniform = [b for b in lay if b.kind == "uniform"]
+    # One CDF call for every uniform coordinate (one copy in the compiled sampler).
+    p = _split(latent.uniform_from_normal(jnp.concatenate([jnp.ravel(draws[b.name]) for b in uniform])), uniform)
+    for b in uniform:
+        draws[b.name] = p[b.name] if (b.low, b.high) == (0.0, 1.0) else \
+            jnp.maximum(b.low, p[b.name] * (b.high - b.low) + b.low)
+    return draws
+
+
+def _lamps_and_masks(cfg, draws, has_rec):
     """The episode's failed lamps (paper §6) and knocked-loose masks (paper §7).
 
     Each of the ``LIGHTS_PER_HOUSING`` lamps of each housing fails for the episode
@@ -472,26 +584,106 @@ def _lamps_and_masks(cfg, key, has_rec):
 
     Args:
         cfg: Configuration (:class:`Knobs`).
-        key: The episode key.
+        draws: The episode's uniforms by latent block (:func:`_latent_draws`):
+            ``"lamp"`` (2, LIGHTS_PER_HOUSING) and ``"mask_hit"`` (2,) in [0, 1),
+            ``"mask_size"`` (2,) in [-1, 1), ``"mask_direction"`` (2,) in [0, 2 pi).
         has_rec: (2,) bool, a target is present at that end.
 
     Returns:
         ``(lamps, misaligned, mask_shift)``: (2, LIGHTS_PER_HOUSING) lamp outputs,
         (2,) bool, (2, 2) shifts in (u, v) [m].
     """
-    lamps = (jax.random.uniform(jax.random.fold_in(key, _LAMP_STREAM), (2, C.LIGHTS_PER_HOUSING))
-             >= cfg.lamp_failure_prob).astype(jnp.float32)
-    k_hit, k_size, k_dir = jax.random.split(jax.random.fold_in(key, _MASK_STREAM), 3)
-    misaligned = cfg.mask_laminated & has_rec & (jax.random.uniform(k_hit, (2,)) < cfg.mask_misalign_prob)
-    size = cfg.mask_misalign_in * IN * (1.0 + C.MASK_MISALIGN_SPREAD
-                                        * jax.random.uniform(k_size, (2,), minval=-1.0, maxval=1.0))
-    ang = jax.random.uniform(k_dir, (2,), maxval=2.0 * jnp.pi)
+    lamps = (draws["lamp"] >= cfg.lamp_failure_prob).astype(jnp.float32)
+    misaligned = cfg.mask_laminated & has_rec & (draws["mask_hit"] < cfg.mask_misalign_prob)
+    size = cfg.mask_misalign_in * IN * (1.0 + C.MASK_MISALIGN_SPREAD * draws["mask_size"])
+    ang = draws["mask_direction"]
     shift = size[:, None] * jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=-1)
     return lamps, misaligned, jnp.where(misaligned[:, None], shift, 0.0)
 
 
+def sample_episode_from_latent(cfg: EpisodeConfig, table, u, key, install, episode) -> EpisodeParams:
+    """One episode's parameters from its latent vector (pure JAX; vmap for a batch).
+
+    Every episode-level draw comes from ``u`` (:mod:`asal_batch.latent`): a
+    ``"normal"`` block is scaled by its sigma, a ``"uniform"`` block goes through
+    ``Phi`` to its range. What ``u`` does not hold comes from ``key``: the
+    per-image sensor noise and the per-move robot repeatability (drawn during the
+    approach and grasp from ``EpisodeParams.key``), and the operator's fresh
+    decisions on a retry (:meth:`asal_batch.runner.Runner.run_batch`). A sampler
+    that perturbs ``u`` keeps the key (the same noise, a deterministic ``g(u)``) or
+    redraws it.
+
+    With ``u = latent_from_key(table, key)`` in the same jit this is the keyed
+    sampler bit for bit (:func:`sample_episode`). A ``u`` stored and passed to
+    another jit gives the same uniforms and decisions, but the scaled normals only
+    within float32 rounding (1-2 ulp: XLA fuses a keyed draw with its sigma
+    differently from a multiply of a stored ``u``); the same ``u`` always gives the
+    same episode.
+
+    Args:
+        cfg: Static configuration (or :class:`Knobs`).
+        table: :class:`InstallTable` as JAX arrays.
+        u: ``(latent_dim(n_struts),)`` latent vector.
+        key: The episode key (:func:`episode_key`): the noise not in ``u``.
+        install: Row of the install table (int).
+        episode: Episode index (int), kept for the outcome record.
+
+    Returns:
+        The :class:`EpisodeParams` of the episode.
+
+    Raises:
+        ValueError: Where ``u`` does not fit the layout of the table's truss.
+    """
+    n_struts = table.influence.shape[-1]
+    u = jnp.asarray(u, jnp.float32)
+    if u.shape != (latent.latent_dim(n_struts),):
+        raise ValueError(f"a latent vector of shape {u.shape} does not fit the layout of {n_struts} struts "
+                         f"(d = {latent.latent_dim(n_struts)})")
+    d = _latent_draws(u, n_struts)
+    strut_err = cfg.strut_length_sigma * d["strut_length"]
+    fab_pos = jnp.einsum("sij,j->si", table.influence[install], strut_err)
+    mis = cfg.receptacle_misalign_sigma * d["receptacle_misalign"]
+    base = cfg.base_position_sigma * d["base_position"]
+    gs = cfg.gravity_scale
+    offset = gs * table.grav[install] + fab_pos + mis + base
+    has = table.has_rec[install][:, None]
+    groove_offset = jnp.where(has, offset, 0.0)
+    # The target rides on its receptacle: same rigid displacement (its own sag term).
+    target_offset = jnp.where(has, gs * table.grav_target[install] + fab_pos + mis + base, 0.0)
+    tilt = jnp.deg2rad(cfg.receptacle_axis_sigma_deg) * d["receptacle_axis"]
+    # Each dot off its place (hand-laid tape, §3) and, rarely, a laminated mask knocked loose
+    # (§7): what a planar pose estimate makes of them is a shift plus shape terms
+    # (sensing.fabrication_terms).
+    dots = cfg.dot_position_sigma_in * IN * d["dot_position"]
+    lamps, misaligned, mask = _lamps_and_masks(cfg, d, table.has_rec[install])
+    fab_bias, fab_shape = fabrication_terms(dots, mask)
+    robot_bias = jnp.concatenate([cfg.robot_bias_sigma * d["robot_bias"],
+                                  jnp.deg2rad(cfg.robot_bias_rot_sigma_deg) * d["robot_bias_rot"]])
+    vap_error = jnp.concatenate([cfg.vap_arrival_sigma * d["vap_arrival"],
+                                 jnp.deg2rad(cfg.vap_arrival_rot_sigma_deg) * d["vap_arrival_rot"]])
+    cam = jnp.concatenate([cfg.camera_mount_sigma * d["camera_mount"],
+                           jnp.deg2rad(cfg.camera_mount_rot_sigma_deg) * d["camera_mount_rot"]], axis=1)
+    k_roll = cfg.ee_roll_stiffness * jnp.exp(cfg.ee_roll_stiffness_spread * d["ee_roll_stiffness"])
+    # The arm's absolute error varying over the workspace: random Fourier features of a
+    # Gaussian covariance (frames.robot_field).
+    field_freq = d["robot_field_freq"] / cfg.robot_field_length
+    field_amp = cfg.robot_field_sigma * d["robot_field_amp"]
+    return EpisodeParams(
+        install=jnp.asarray(install, jnp.int32), episode=jnp.asarray(episode, jnp.int32),
+        groove_offset=groove_offset, target_offset=target_offset, axis_tilt=tilt, fab_bias=fab_bias,
+        fab_shape=fab_shape, dot_offsets=dots, mask_shift=mask, mask_misaligned=misaligned,
+        intensity_scale=jnp.ones(()), lamps=lamps, shadow_scale=jnp.asarray(cfg.shadow_scale, jnp.float32),
+        robot_bias=robot_bias, robot_field_freq=field_freq, robot_field_phase=d["robot_field_phase"],
+        robot_field_amp=field_amp, vap_error=vap_error, cam_mount=cam, ee_roll_stiffness=k_roll,
+        operator_u=d["operator"], key=jax.random.fold_in(key, 7))
+
+
 def sample_episode(cfg: EpisodeConfig, table, key, install, episode) -> EpisodeParams:
-    """Draw one episode's parameters (pure JAX; vmap over keys for a batch).
+    """Draw one episode's parameters from its key (pure JAX; vmap over keys for a batch).
+
+    The latent vector of the key's draws mapped back
+    (:func:`sample_episode_from_latent` of :func:`latent_from_key`): a seeded
+    episode is the latent sampler at ``u ~ N(0, I)``.
 
     Args:
         cfg: Static configuration.
@@ -503,55 +695,32 @@ def sample_episode(cfg: EpisodeConfig, table, key, install, episode) -> EpisodeP
     Returns:
         The :class:`EpisodeParams` of the episode.
     """
-    ks = jax.random.split(key, 13)
-    n_struts = table.influence.shape[-1]
-    normal = jax.random.normal
-    strut_err = cfg.strut_length_sigma * normal(ks[0], (n_struts,))
-    fab_pos = jnp.einsum("sij,j->si", table.influence[install], strut_err)
-    mis = cfg.receptacle_misalign_sigma * normal(ks[1], (2, 3))
-    base = cfg.base_position_sigma * normal(ks[2], (3,))
-    gs = cfg.gravity_scale
-    offset = gs * table.grav[install] + fab_pos + mis + base
-    has = table.has_rec[install][:, None]
-    groove_offset = jnp.where(has, offset, 0.0)
-    # The target rides on its receptacle: same rigid displacement (its own sag term).
-    target_offset = jnp.where(has, gs * table.grav_target[install] + fab_pos + mis + base, 0.0)
-    tilt = jnp.deg2rad(cfg.receptacle_axis_sigma_deg) * normal(ks[3], (2, 2))
-    n_dots = len(C.TARGET_DOTS_IN)
-    # Each dot off its place (hand-laid tape, §3) and, rarely, a laminated mask knocked loose
-    # (§7): what a planar pose estimate makes of them is a shift plus shape terms
-    # (sensing.fabrication_terms). ks[5] drew the removed every-target mask shift: unused.
-    dots = cfg.dot_position_sigma_in * IN * normal(ks[4], (2, n_dots, 2))
-    lamps, misaligned, mask = _lamps_and_masks(cfg, key, table.has_rec[install])
-    fab_bias, fab_shape = fabrication_terms(dots, mask)
-    robot_bias = jnp.concatenate([cfg.robot_bias_sigma * normal(ks[6], (3,)),
-                                  jnp.deg2rad(cfg.robot_bias_rot_sigma_deg) * normal(ks[7], (3,))])
-    vap_error = jnp.concatenate([cfg.vap_arrival_sigma * normal(ks[8], (3,)),
-                                 jnp.deg2rad(cfg.vap_arrival_rot_sigma_deg) * normal(ks[12], (3,))])
-    cam = jnp.concatenate([cfg.camera_mount_sigma * normal(ks[9], (2, 3)),
-                           jnp.deg2rad(cfg.camera_mount_rot_sigma_deg) * normal(ks[10], (2, 3))], axis=1)
-    k_roll = cfg.ee_roll_stiffness * jnp.exp(cfg.ee_roll_stiffness_spread * normal(ks[11], ()))
-    op = jax.random.uniform(jax.random.fold_in(key, 101), (8,))
-    # The arm's absolute error varying over the workspace: random Fourier features of a
-    # Gaussian covariance (frames.robot_field); new keys, so the draws above stay as they were.
-    n_feat = C.ROBOT_FIELD_FEATURES
-    field_freq = normal(jax.random.fold_in(key, 1831), (n_feat, 3)) / cfg.robot_field_length
-    field_phase = jax.random.uniform(jax.random.fold_in(key, 1832), (n_feat,), maxval=2 * jnp.pi)
-    field_amp = cfg.robot_field_sigma * normal(jax.random.fold_in(key, 1833), (n_feat, 3))
-    return EpisodeParams(
-        install=jnp.asarray(install, jnp.int32), episode=jnp.asarray(episode, jnp.int32),
-        groove_offset=groove_offset, target_offset=target_offset, axis_tilt=tilt, fab_bias=fab_bias,
-        fab_shape=fab_shape, dot_offsets=dots, mask_shift=mask, mask_misaligned=misaligned,
-        intensity_scale=jnp.ones(()), lamps=lamps, shadow_scale=jnp.asarray(cfg.shadow_scale, jnp.float32),
-        robot_bias=robot_bias, robot_field_freq=field_freq, robot_field_phase=field_phase,
-        robot_field_amp=field_amp, vap_error=vap_error, cam_mount=cam, ee_roll_stiffness=k_roll,
-        operator_u=op, key=jax.random.fold_in(key, 7))
+    return sample_episode_from_latent(cfg, table, latent_from_key(table, key), key, install, episode)
 
 
 def sample_batch(cfg: EpisodeConfig, table, seed: int, point: int, installs, episodes) -> EpisodeParams:
     """Draw a batch: one episode per (install row, episode index) pair."""
     installs = jnp.asarray(installs, jnp.int32)
     episodes = jnp.asarray(episodes, jnp.int32)
-    base = jax.random.fold_in(jax.random.PRNGKey(seed), point)
-    keys = jax.vmap(lambda e: jax.random.fold_in(base, e))(episodes)
+    keys = episode_keys(seed, point, episodes)
     return jax.vmap(lambda k, i, e: sample_episode(cfg, table, k, i, e))(keys, installs, episodes)
+
+
+def sample_batch_from_latent(cfg: EpisodeConfig, table, u_batch, keys, installs, episodes) -> EpisodeParams:
+    """A batch from latent vectors: one episode per (u, key, install row, episode index).
+
+    Args:
+        cfg: Configuration (or :class:`Knobs`).
+        table: :class:`InstallTable` as JAX arrays.
+        u_batch: ``(n, d)`` latent vectors.
+        keys: ``(n,)`` episode keys, the noise not in ``u`` (:func:`episode_keys`).
+        installs: ``(n,)`` install-table rows.
+        episodes: ``(n,)`` episode indices (for the outcome record).
+
+    Returns:
+        Batched :class:`EpisodeParams`.
+    """
+    installs = jnp.asarray(installs, jnp.int32)
+    episodes = jnp.asarray(episodes, jnp.int32)
+    return jax.vmap(lambda u, k, i, e: sample_episode_from_latent(cfg, table, u, k, i, e))(
+        jnp.asarray(u_batch, jnp.float32), keys, installs, episodes)

@@ -25,7 +25,9 @@ import pandas as pd
 
 from asal_batch import constants as C
 from asal_batch.compile_cache import enable_compile_cache
-from asal_batch.episode import SCENARIO_NAMES, EpisodeConfig, EpisodeParams, build_install_table, sample_batch
+from asal_batch.episode import (SCENARIO_NAMES, EpisodeConfig, EpisodeParams, build_install_table, episode_keys,
+                                sample_batch, sample_batch_from_latent)
+from asal_batch.latent import latent_dim
 from asal_batch.guidance import procedure as P
 from asal_batch.limit_state import limit_state_columns
 from asal_batch.plants import batch_model as bm
@@ -174,6 +176,64 @@ class Runner:
         installs = np.asarray(installs, np.int32)
         episodes = np.asarray(episodes, np.int32)
         params = fns["sample"](self.table, knobs, seed, point, installs, episodes)
+        return self._run_sampled(cfg, params, seed, point, backend, sensor)
+
+    def run_latent_batch(self, cfg: EpisodeConfig, installs: np.ndarray, episodes: np.ndarray, u: np.ndarray,
+                         seed: int, point: int = 0, backend: str = "mjx", sensor: Sensor | None = None,
+                         keys=None) -> pd.DataFrame:
+        """Run one batch of episodes from given latent vectors (:mod:`asal_batch.latent`).
+
+        As :meth:`run_batch`, but every episode-level draw comes from ``u``
+        (:func:`asal_batch.episode.sample_episode_from_latent`); the sensor noise,
+        the per-move robot repeatability and the operator's retry decisions still
+        come from the episode keys, as in :meth:`run_batch` (a rendered sensor seeds
+        its image noise from (seed, point, episode, attempt)). With ``u`` from
+        :func:`asal_batch.episode.latent_batch` of the same (seed, point, episodes)
+        this is :meth:`run_batch` but for float32 rounding: the same uniforms and
+        draw decisions, the scaled normals within 1-2 ulp
+        (:func:`~asal_batch.episode.sample_episode_from_latent`), which the grasp
+        physics carries into the continuous outcome columns (~1e-5 in); the same
+        ``u`` always gives the same rows, so store ``u`` (``asal_batch.latent.latent_frame``)
+        to replay an episode.
+
+        Args:
+            cfg: Study-point configuration.
+            installs: Install-table rows, one per episode.
+            episodes: Episode indices (with ``seed`` and ``point`` the keys of the
+                noise not in ``u``, and the outcome record).
+            u: ``(n, latent_dim)`` latent vectors, one per episode.
+            seed: Study seed.
+            point: Study point index.
+            backend: ``"mjx"`` or ``"mujoco"``.
+            sensor: The camera :class:`Sensor`; None: :data:`NOISE_SENSOR`.
+            keys: ``(n, 2)`` episode keys to use instead of those of (seed, point,
+                episodes) (a sampler that redraws the noise with ``u``).
+
+        Returns:
+            One outcome row per episode, in the order of ``u``.
+        """
+        if backend not in ("mjx", "mujoco"):
+            raise ValueError(f"backend {backend!r} is not one of 'mjx', 'mujoco'")
+        sensor = NOISE_SENSOR if sensor is None else sensor
+        installs = np.asarray(installs, np.int32)
+        episodes = np.asarray(episodes, np.int32)
+        u = np.asarray(u, np.float32)
+        d = latent_dim(self.table_np.influence.shape[-1])
+        if u.shape != (len(installs), d) or len(episodes) != len(installs):
+            raise ValueError(f"u of shape {u.shape} must be (n, {d}) with n = {len(installs)} installs "
+                             f"and {len(episodes)} episodes")
+        fns = latent_batch_functions()
+        keys = fns["keys"](seed, point, episodes) if keys is None else jnp.asarray(keys)
+        params = fns["sample"](self.table, cfg.knobs(), u, keys, installs, episodes)
+        return self._run_sampled(cfg, params, seed, point, backend, sensor)
+
+    def _run_sampled(self, cfg: EpisodeConfig, params: EpisodeParams, seed: int, point: int, backend: str,
+                     sensor: Sensor) -> pd.DataFrame:
+        """Approach, grasp and operator retries of already sampled episodes (the part of
+        :meth:`run_batch` after its sampling, for :meth:`run_latent_batch`)."""
+        fns = batch_functions()
+        knobs = cfg.knobs()
+        installs = np.asarray(params.install, np.int32)
         fields = bm.episode_fields(self.table_np, installs, np.asarray(params.groove_offset),
                                    np.asarray(params.ee_roll_stiffness))
         jfields = {k: jnp.asarray(v) for k, v in fields.items()}
@@ -181,15 +241,12 @@ class Runner:
         def attempt(p, k=0, sel=None):
             f, jf = fields, jfields
             if sel is not None:
-                # Only the episodes that need it (a sensor that runs episodes one at a time).
                 p = jax.tree.map(lambda x: x[sel], p)
                 f = {key: v[sel] for key, v in fields.items()}
                 jf = {key: jnp.asarray(v) for key, v in f.items()}
             n = int(np.asarray(p.install).shape[0])
             a = sensor.approach(self, cfg, p, seed, point, k)
             if sensor.grasp_batch is not None:
-                # The grasp plants are jitted per batch shape: pad to a fixed size so that
-                # every batch and retry subset of this sensor shares one compile.
                 size = sensor.grasp_batch * -(-n // sensor.grasp_batch)
                 p, a, f = (_pad(x, size) for x in (p, a, f))
                 jf = {key: jnp.asarray(v) for key, v in f.items()}
@@ -201,21 +258,16 @@ class Runner:
 
         df = attempt(params)
         df["attempts"] = 1
-        # Paper §6: after an abort the system releases, returns to the VAP and the
-        # operator may re-initiate vision guidance. Same episode, fresh sensor noise.
+        # The operator retry of run_batch (paper §6), unchanged: fresh sensor noise and
+        # fresh operator decisions from the episode key (not from u).
         for k in range(1, int(cfg.max_attempts) if cfg.operator_retry else 1):
-            # A collision stop the operator recovers is an abort to the VAP too (paper §6).
             again = (df.failure == "aborted_by_operator").values | \
                 ((df.failure == "collision_approach").values & (cfg.collision_recovery == "operator"))
             if not again.any():
                 break
             retry = params._replace(key=jax.vmap(lambda kk: jax.random.fold_in(kk, 1000 + k))(params.key))
-            # The operator decides afresh on the retry (the first attempt's draws would
-            # repeat the same confirmation and the same failed repositioning).
             fresh = jax.vmap(lambda kk: jax.random.uniform(jax.random.fold_in(kk, 1838), (8,)))
             retry = retry._replace(operator_u=fresh(retry.key))
-            # A jitted batch keeps its shape (one compile); a per-episode sensor re-runs
-            # only the aborted episodes.
             sel = np.nonzero(again)[0] if sensor.retries_subset else None
             df2 = attempt(retry, k, sel)
             if sel is not None:
@@ -226,6 +278,22 @@ class Runner:
             for c in df.columns:
                 df.loc[again, c] = df2[c].values
         return df
+
+
+@functools.lru_cache(maxsize=1)
+def latent_batch_functions() -> dict:
+    """The jitted functions of :meth:`Runner.run_latent_batch` (compiled once per batch shape).
+
+    Returns:
+        ``{"keys": (seed, point, episodes) -> keys, "sample": (table, knobs, u, keys,
+        installs, episodes) -> EpisodeParams}``.
+    """
+    enable_compile_cache()
+    return {
+        "keys": jax.jit(episode_keys),
+        "sample": jax.jit(lambda table, knobs, u, keys, inst, eps:
+                          sample_batch_from_latent(knobs, table, u, keys, inst, eps)),
+    }
 
 
 def _carry_over(df2: pd.DataFrame, prev: pd.DataFrame, back: float) -> None:

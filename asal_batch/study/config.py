@@ -54,6 +54,7 @@ from asal_batch.study.schema import (
     type_ok,
     unknown_message,
 )
+from asal_batch.study.rare_spec import parse_rare_event
 from asal_batch.study.sweep import expand_points, parse_sweep
 from asal_batch.truss.script import load_plan
 
@@ -92,7 +93,7 @@ OVERRIDE_FLAGS = {
     "batch_size": "--batch-size",
     "noise_params": "--noise-params",
 }
-TABLES = ("study", "config", "sweep")
+TABLES = ("study", "config", "sweep", "rare_event")
 #: Largest study file read: study files are a few kB of text; a bigger file (or a
 #: device such as /dev/zero) is a mistake, and reading it whole would fill memory.
 MAX_FILE_BYTES = 1 << 20
@@ -129,6 +130,9 @@ class Study:
             written beside the results).
         sweep: The validated ``[sweep]`` table
             (:class:`~asal_batch.study.sweep.Sweep`), or ``None`` for a single point.
+        rare_event: The validated ``[rare_event]`` table
+            (:class:`~asal_batch.study.rare.RareEvent`), or ``None``: the study
+            estimates failure probabilities instead of running plain episodes.
         noise_params: Absolute path of a camera-model parameter file (JSON, as
             ``asal-batch validate`` writes it), or ``None`` for the defaults.
     """
@@ -146,6 +150,7 @@ class Study:
     overrides: tuple[tuple[str, Any], ...] = ()
     sweep: Any = None
     noise_params: Path | None = None
+    rare_event: Any = None
 
     def camera_model(self):
         """The statistical camera model's parameters: the study's file, or the defaults."""
@@ -195,6 +200,8 @@ class Study:
             lines.append(f"{f.name} = {toml_value(getattr(self.config, f.name))}")
         if self.sweep is not None:
             lines += [""] + self.sweep.to_toml()
+        if self.rare_event is not None:
+            lines += [""] + self.rare_event.to_toml()
         return "\n".join(lines) + "\n"
 
 
@@ -258,6 +265,7 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
     _check_study_values(v)
     config = _build_config(config_raw, where)
     sweep = parse_sweep(raw["sweep"], config, v.values["seed"], where) if "sweep" in raw else None
+    rare_event = parse_rare_event(raw["rare_event"], where) if "rare_event" in raw else None
     script = _named_file(v, "script", path)
     noise_params = _named_file(v, "noise_params", path)
     if noise_params is not None:
@@ -272,13 +280,18 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
     except OSError as exc:
         raise StudyError(f"{where}: [study] script: cannot read {script}: {exc.strerror or exc}") from None
     spec = _select_installs(v, plan)
+    if rare_event is not None and rare_event.installs is not None:
+        try:
+            plan.select(rare_event.installs)
+        except (ValueError, KeyError) as exc:
+            raise StudyError(f"{where}: [rare_event] installs = {rare_event.installs!r}: {exc}") from None
     values = v.values
     return Study(
         name=values["name"], description=values["description"], seed=values["seed"],
         episodes=values["episodes"], installs=spec, backend=values["backend"],
         batch_size=values["batch_size"], script=script, config=config, path=path,
         overrides=tuple((k, v.given[k]) for k in OVERRIDE_FLAGS if k in v.given), sweep=sweep,
-        noise_params=noise_params)
+        noise_params=noise_params, rare_event=rare_event)
 
 
 def _read_toml(path: Path) -> dict:
@@ -344,7 +357,7 @@ def _check_keys(raw: dict, where: str) -> tuple[dict, dict]:
         if table in cfg_types:
             fail(f"key {table!r} is outside any table; put it under [config]")
         fail(unknown_message(f"unknown table [{key_text(table)}]", suggest(table, TABLES),
-                             "the tables are [study], [config] and [sweep]"))
+                             "the tables are [study], [config], [sweep] and [rare_event]"))
 
     study_raw = dict(raw.get("study", {}))
     config_raw = dict(raw.get("config", {}))

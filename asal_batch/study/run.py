@@ -39,6 +39,7 @@ import tqdm
 
 from asal_batch.study import distributed
 from asal_batch.study.config import Study, load_study, resolve_plan
+from asal_batch.study.rare import run_rare_event
 from asal_batch.study.store import MANIFEST, PARTS, ResultStore, is_empty_dir, load_results, study_hash
 from asal_batch.study.summary import sweep_summary
 from asal_batch.study.sweep import point_configs
@@ -237,6 +238,8 @@ def _connect(cluster) -> distributed.StudyCluster | None:
 
 
 def _run(study: Study, out, resume: bool, cluster, state: _RunState, log, progress) -> StudyRun:
+    if study.rare_event is not None:
+        return _run_rare(study, out, resume, cluster, log, progress)
     plan = study.plan()
     installs = study.install_numbers(plan)
     points = study.points()
@@ -288,6 +291,23 @@ def _run(study: Study, out, resume: bool, cluster, state: _RunState, log, progre
     log(f"{study.name}: {n_total} episodes in {wall:.1f} s ({n_total / max(wall, 1e-9):.1f} episodes/s)")
     return StudyRun(study=study, out=out, table=df, summary=text, paths=paths, n_episodes=n_total,
                     wall_s=wall, resumed=resumed)
+
+
+def _run_rare(study: Study, out, resume: bool, cluster, log, progress) -> StudyRun:
+    """A ``[rare_event]`` study: failure probabilities per install (:mod:`asal_batch.study.rare`)."""
+    if cluster is not None:
+        raise ValueError("[rare_event] studies run on this machine: --cluster is not supported for them yet "
+                         "(their levels are sequential; each level's batch already uses every core)")
+    out = os.fspath(out) if out is not None else os.path.join(RESULTS_ROOT, study.name)
+    t0 = time.perf_counter()
+    res = run_rare_event(study, out, resume, log, progress)
+    table = res["table"]
+    text = "failure probability per install (asal_batch.study.rare):\n" + table.to_string(index=False)
+    _write_text(os.path.join(out, "study.toml"), study.to_toml())
+    _write_text(os.path.join(out, "summary.md"), f"# {study.name}\n\n```\n{text}\n```\n")
+    return StudyRun(study=study, out=out, table=table, summary=text,
+                    paths=res["paths"] + [os.path.join(out, "study.toml"), os.path.join(out, "summary.md")],
+                    n_episodes=res["episodes"], wall_s=time.perf_counter() - t0, resumed=resume)
 
 
 class _PartRunner:

@@ -112,6 +112,11 @@ def build_report(results_dir: str | os.PathLike, out_dir: str | os.PathLike | No
     """
     if fmt not in FORMATS:
         raise ValueError(f"figure format {fmt!r} is not one of {', '.join(FORMATS)}")
+    if (Path(results_dir) / "failure_probability.csv").exists():
+        # A [rare_event] study: failure probabilities per install, not an episode table.
+        from asal_batch.study.rare import rare_report
+
+        return rare_report(results_dir, out_dir)
     run = load_run(results_dir, allow_partial=allow_partial)
     out = Path(out_dir) if out_dir is not None else run.root / "report"
     if out.exists() and not out.is_dir():

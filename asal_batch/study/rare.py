@@ -1,0 +1,353 @@
+"""Failure probabilities too small to count: a study's ``[rare_event]`` table.
+
+A ``[rare_event]`` study estimates, per study point and install, the probability
+that an episode fails, ``P(limit_state < 0)``, with subset simulation or
+cross-entropy importance sampling (:mod:`asal_batch.rare_event`) instead of
+running ``episodes`` plain episodes::
+
+    [rare_event]
+    method = "subset"            # or "cross_entropy"
+    installs = "69,73,77"        # default: the study's installs
+    p0 = 0.1                     # conditional probability of a level (subset)
+    episodes_per_level = 1000    # episodes of each level
+    max_levels = 6               # levels before the method reports a bound
+    final_episodes = 1000        # cross-entropy's final importance-sampling run
+
+The episodes come from latent vectors (:mod:`asal_batch.latent`): every
+episode-level draw is a coordinate of ``u ~ N(0, I)``, which the samplers
+propose, perturb and weight, run through the same compiled batch functions as
+any study (:meth:`asal_batch.runner.Runner.run_latent_batch`). The per-image
+sensor noise and the per-move robot repeatability are not in ``u``: every
+evaluation draws them afresh from its own episode key (an episode index past
+:data:`EPISODE_BASE`). For subset simulation that is an independence proposal
+of the noise inside each Markov step, which leaves the joint distribution
+invariant (the step is accepted when the episode stays in the level's failure
+domain); for importance sampling the noise keeps its own distribution and its
+weight is 1.
+
+Results (in the results directory): ``failure_probability.csv`` (one row per
+install and point), ``rare_failures.parquet`` (the failing episodes found, their
+outcome rows with their latent vectors), ``rare_levels.csv`` and
+``rare_levels.parquet`` (each level's threshold and limit-state values),
+``rare_drivers.csv`` (the most likely failure point's leading coordinates),
+and the figures ``failure_probability.png`` and ``rare_levels.png``. Each
+finished (point, install) is kept under ``rare/``, so ``--resume`` goes on
+where an interrupted run stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import tqdm
+
+from asal_batch import rare_event as R
+from asal_batch.latent import latent_dim, latent_frame, latent_names
+from asal_batch.study.config import resolve_plan
+from asal_batch.study.rare_spec import KEYS, METHODS, RareEvent, parse_rare_event
+from asal_batch.study.sweep import point_configs
+from asal_batch.tables import markdown_table
+
+__all__ = ["EPISODE_BASE", "KEYS", "METHODS", "N_DRIVERS", "EpisodeLimitState", "RareEvent", "estimate",
+           "parse_rare_event", "rare_report", "run_rare_event"]
+
+#: Episode indices of rare-event evaluations start here (their keys draw the sensor
+#: noise); choice: 2^24, past any plain study's episodes (at most 10^6 a point).
+EPISODE_BASE = 1 << 24
+#: Leading latent coordinates reported per install (``rare_drivers.csv``). choice.
+N_DRIVERS = 8
+
+
+class EpisodeLimitState:
+    """``g(u)`` of one install at one study point: a batch of episodes from latent vectors.
+
+    Calls are padded to one of a few fixed batch shapes (one compile each), and
+    every evaluated episode gets a fresh episode index (fresh sensor noise).
+    The outcome rows of failing episodes are kept with their latent vectors.
+    """
+
+    def __init__(self, runner, cfg, install: int, seed: int, point: int, backend: str, shapes: tuple[int, ...]):
+        self.runner, self.cfg, self.row = runner, cfg, install - 1
+        self.seed, self.point, self.backend = seed, point, backend
+        self.shapes = tuple(sorted(set(shapes)))
+        self.count = 0
+        self.failures: list[pd.DataFrame] = []
+
+    def __call__(self, u: np.ndarray) -> np.ndarray:
+        u = np.asarray(u, np.float32)
+        out = np.empty(len(u))
+        for start in range(0, len(u), self.shapes[-1]):
+            chunk = u[start:start + self.shapes[-1]]
+            n = len(chunk)
+            size = next(s for s in self.shapes if s >= n)
+            padded = np.concatenate([chunk, np.repeat(chunk[-1:], size - n, axis=0)]) if size > n else chunk
+            episodes = EPISODE_BASE + self.count + np.arange(size, dtype=np.int64)
+            df = self.runner.run_latent_batch(self.cfg, np.full(size, self.row, np.int32),
+                                              episodes.astype(np.int32), padded, self.seed, self.point,
+                                              self.backend).iloc[:n]
+            self.count += size
+            ls = df["limit_state"].to_numpy(float)
+            out[start:start + n] = ls
+            bad = ls < 0
+            if bad.any():
+                lat = latent_frame(chunk[bad], self.runner.table_np.influence.shape[-1])
+                self.failures.append(pd.concat([df[bad].reset_index(drop=True), lat], axis=1))
+        return out
+
+
+def estimate(runner, cfg, spec: RareEvent, install: int, seed: int, point: int, backend: str):
+    """Run the rare-event method for one install and point.
+
+    Returns:
+        ``(result, g)``: the :class:`~asal_batch.rare_event.RareEventResult` and the
+        :class:`EpisodeLimitState` (its failing episodes and the episodes it ran).
+    """
+    d = latent_dim(runner.table_np.influence.shape[-1])
+    n = spec.episodes_per_level
+    chains = max(1, int(round(n * spec.p0)))
+    g = EpisodeLimitState(runner, cfg, install, seed, point, backend, shapes=(chains, n))
+    rng_seed = int(seed) * 1_000_003 + 7919 * int(point) + int(install)
+    if spec.method == "subset":
+        result = R.subset_simulation(g, d, p0=spec.p0, n_per_level=n, max_levels=spec.max_levels, seed=rng_seed)
+    else:
+        result = R.cross_entropy(g, d, rho=spec.p0, n_per_level=n, n_final=spec.final_episodes,
+                                 max_levels=spec.max_levels, seed=rng_seed)
+    return result, g
+
+
+def result_row(result, install: int, point: int, episodes: int) -> dict:
+    """One row of ``failure_probability.csv``."""
+    p, cov = float(result.p_fail), float(result.cov)
+    brute = R.brute_force_episodes(p, cov) if p > 0 and math.isfinite(cov) and cov > 0 else math.nan
+    return {"install": install, "point": point, "p_fail": p, "ci_low": float(result.ci_low),
+            "ci_high": float(result.ci_high), "cov": cov, "episodes": int(episodes), "method": result.method,
+            "reached": bool(getattr(result, "reached", True)), "levels": len(result.levels),
+            "brute_force_episodes": brute}
+
+
+def unit_path(out: Path, point: int, install: int) -> Path:
+    """Folder of one finished (point, install) unit under ``out/rare``."""
+    return out / "rare" / f"point{point:04d}_install{install:03d}"
+
+
+def save_unit(out: Path, point: int, install: int, result, g: EpisodeLimitState, names: list[str]) -> dict:
+    """Write one unit's row, levels, drivers and failures; returns its row."""
+    folder = unit_path(out, point, install)
+    tmp = folder.with_name(folder.name + ".tmp")
+    tmp.mkdir(parents=True, exist_ok=True)
+    row = result_row(result, install, point, g.count)
+    levels = [{"point": point, "install": install, "level": i + 1, "threshold": float(lv.threshold),
+               "evaluations": int(lv.evaluations), "g": np.asarray(lv.g, float).tolist()}
+              for i, lv in enumerate(result.levels)]
+    drivers = []
+    # The most likely failure (the failing vector nearest the origin), and the mean of the
+    # failures, which scatters less in the many coordinates that do not matter.
+    for of in ("most_likely", "mean"):
+        for rank, drv in enumerate(result.drivers(names=names, top=N_DRIVERS, of=of), start=1):
+            drivers.append({"point": point, "install": install, "of": of, "rank": rank, **drv._asdict()})
+    (tmp / "unit.json").write_text(json.dumps({"row": row, "levels": levels, "drivers": drivers}))
+    fails = pd.concat(g.failures, ignore_index=True) if g.failures else pd.DataFrame()
+    fails.to_parquet(tmp / "failures.parquet", index=False)
+    os.replace(tmp, folder)  # a unit is there whole or not at all
+    return row
+
+
+def load_unit(out: Path, point: int, install: int) -> dict | None:
+    """A finished unit's record, or None."""
+    path = unit_path(out, point, install) / "unit.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def run_rare_event(study, out: str | os.PathLike, resume: bool, log, progress: bool | None = None) -> dict:
+    """Estimate every (point, install) of a ``[rare_event]`` study; write its files.
+
+    Args:
+        study: The :class:`~asal_batch.study.config.Study` (with ``rare_event``).
+        out: Results directory (new or empty, or with ``resume`` an interrupted one).
+        resume: Keep the finished units under ``out/rare`` and run the rest.
+        log: Called with status lines.
+        progress: Progress bar on stderr (None: on a terminal only).
+
+    Returns:
+        ``{"table": failure_probability DataFrame, "paths": [...], "episodes": int}``.
+
+    Raises:
+        ValueError: When ``out`` is not empty and ``resume`` is not set.
+    """
+    # The runner loads JAX and MuJoCo: imported when a rare-event study runs, not when one loads.
+    from asal_batch.runner import Runner
+
+    spec = study.rare_event
+    out = Path(out)
+    if out.exists() and any(out.iterdir()) and not resume:
+        raise ValueError(f"{out} is not empty: pick another --out, or --resume an interrupted run there")
+    out.mkdir(parents=True, exist_ok=True)
+    plan = study.plan()
+    installs = study.install_numbers(plan) if spec.installs is None else _installs(spec.installs, plan, study)
+    configs = point_configs(study)
+    runners: dict = {}  # one per gravity scale: the plan (scenarios, sag) depends on it
+
+    def runner_of(cfg):
+        if cfg.gravity_scale not in runners:
+            runners[cfg.gravity_scale] = Runner(resolve_plan(study.script, cfg.gravity_scale),
+                                                noise_params=study.camera_model())
+        return runners[cfg.gravity_scale]
+
+    names = latent_names(runner_of(configs[0]).table_np.influence.shape[-1])
+    units = [(p, i) for p in range(len(configs)) for i in installs]
+    rows, t0, ran = [], time.perf_counter(), 0
+    log(f"{study.name}: [rare_event] {spec.method}, {len(units)} units ({len(installs)} installs x "
+        f"{len(configs)} points), {spec.episodes_per_level} episodes a level, backend {study.backend} -> {out}")
+    bar = tqdm.tqdm(total=len(units), desc=study.name, unit="install", disable=None if progress is None else not progress)
+    try:
+        for point, install in units:
+            done = load_unit(out, point, install) if resume else None
+            if done is None:
+                result, g = estimate(runner_of(configs[point]), configs[point], spec, install, study.seed, point,
+                                     study.backend)
+                row = save_unit(out, point, install, result, g, names)
+                ran += row["episodes"]
+                log(f"{study.name}: point {point} install {install}: p_fail {row['p_fail']:.3g} "
+                    f"[{row['ci_low']:.3g}, {row['ci_high']:.3g}], cov {row['cov']:.2f}, "
+                    f"{row['episodes']} episodes{'' if row['reached'] else ' (upper bound)'}")
+            else:
+                row = done["row"]
+            rows.append(row)
+            bar.update(1)
+    finally:
+        bar.close()
+    paths = write_rare_outputs(out, units)
+    table = pd.read_csv(out / "failure_probability.csv")
+    log(f"{study.name}: {ran} episodes run in {time.perf_counter() - t0:.1f} s")
+    return {"table": table, "paths": paths, "episodes": int(table["episodes"].sum())}
+
+
+def _installs(spec: str, plan, study) -> list[int]:
+    """The install numbers of ``[rare_event] installs``, checked like ``[study] installs``."""
+    return dataclasses.replace(study, installs=spec).install_numbers(plan)
+
+
+def write_rare_outputs(out: Path, units) -> list[str]:
+    """Gather the finished units into the result tables and figures."""
+    rows, levels, drivers, fails = [], [], [], []
+    for point, install in units:
+        rec = load_unit(out, point, install)
+        if rec is None:
+            continue
+        rows.append(rec["row"])
+        drivers += rec["drivers"]
+        for lv in rec["levels"]:
+            levels.append(lv)
+        f = pd.read_parquet(unit_path(out, point, install) / "failures.parquet")
+        if len(f):
+            fails.append(f)
+    table = pd.DataFrame(rows, columns=["install", "point", "p_fail", "ci_low", "ci_high", "cov", "episodes",
+                                        "method", "reached", "levels", "brute_force_episodes"])
+    paths = [out / "failure_probability.csv", out / "rare_levels.csv", out / "rare_levels.parquet",
+             out / "rare_drivers.csv", out / "rare_failures.parquet"]
+    table.to_csv(paths[0], index=False)
+    lv = pd.DataFrame([{k: v for k, v in r.items() if k != "g"} for r in levels])
+    lv.to_csv(paths[1], index=False)
+    long = pd.DataFrame([{"point": r["point"], "install": r["install"], "level": r["level"], "limit_state": x}
+                         for r in levels for x in r["g"]])
+    long.to_parquet(paths[2], index=False)
+    pd.DataFrame(drivers).to_csv(paths[3], index=False)
+    (pd.concat(fails, ignore_index=True) if fails else pd.DataFrame()).to_parquet(paths[4], index=False)
+    paths += plot_rare(out, table, long)
+    return [str(p) for p in paths]
+
+
+def plot_rare(out: Path, table: pd.DataFrame, long: pd.DataFrame) -> list[Path]:
+    """``failure_probability.png`` (log scale, intervals) and ``rare_levels.png``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    if len(table):
+        fig, ax = plt.subplots(figsize=(max(5.0, 0.25 * len(table) + 2), 3.6))
+        x = np.arange(len(table))
+        p = table["p_fail"].to_numpy(float)
+        lo, hi = table["ci_low"].to_numpy(float), table["ci_high"].to_numpy(float)
+        floor = max(1e-12, 0.1 * np.nanmin(np.where(p > 0, lo, np.nan))) if (p > 0).any() else 1e-12
+        pp = np.maximum(p, floor)
+        ax.errorbar(x, pp, yerr=[pp - np.maximum(lo, floor), np.maximum(hi, floor) - pp], fmt="o", ms=4,
+                    capsize=2, color="C0")
+        bound = ~table["reached"].to_numpy(bool)
+        ax.scatter(x[bound], pp[bound], marker="v", color="C3", zorder=3, label="upper bound (level not reached)")
+        ax.set_yscale("log")
+        ax.set_xticks(x, [f"{i}" if len(set(table['point'])) == 1 else f"{i}/p{q}"
+                          for i, q in zip(table["install"], table["point"])], rotation=90, fontsize=7)
+        ax.set_xlabel("install")
+        ax.set_ylabel("P(failure) per episode")
+        ax.grid(True, which="both", alpha=0.3)
+        if bound.any():
+            ax.legend(fontsize=7)
+        ax.set_title(f"Failure probability per install ({table['method'].iloc[0]}, 95 % intervals)", fontsize=9)
+        fig.tight_layout()
+        paths.append(out / "failure_probability.png")
+        fig.savefig(paths[-1], dpi=120)
+        plt.close(fig)
+    if len(long):
+        keys = list(long.groupby(["point", "install"]).groups)[:6]
+        fig, axes = plt.subplots(len(keys), 1, figsize=(6, 1.8 * len(keys) + 0.5), squeeze=False)
+        for ax, (point, install) in zip(axes[:, 0], keys):
+            sub = long[(long.point == point) & (long.install == install)]
+            for level, grp in sub.groupby("level"):
+                ax.hist(grp["limit_state"], bins=40, histtype="step", label=f"level {level}")
+            ax.axvline(0.0, color="k", lw=1)
+            ax.set_ylabel(f"install {install}", fontsize=8)
+            ax.legend(fontsize=6, loc="upper right")
+        axes[-1, 0].set_xlabel("limit_state (< 0: failure)")
+        fig.suptitle("Limit-state distribution of each level", fontsize=9)
+        fig.tight_layout()
+        paths.append(out / "rare_levels.png")
+        fig.savefig(paths[-1], dpi=120)
+        plt.close(fig)
+    return paths
+
+
+def rare_report(results_dir: str | os.PathLike, out_dir: str | os.PathLike | None = None) -> dict[str, str]:
+    """``report.md`` of a ``[rare_event]`` results directory (``asal-batch report`` calls it).
+
+    The failure probability per install and point with its interval, CoV, the
+    episodes it cost and what brute force would need for the same CoV; the most
+    likely failure point's leading latent coordinates; the figures.
+
+    Returns:
+        Relative path in ``out_dir`` -> the path written.
+    """
+    root = Path(results_dir)
+    out = Path(out_dir) if out_dir is not None else root / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    table = pd.read_csv(root / "failure_probability.csv")
+    drivers = pd.read_csv(root / "rare_drivers.csv") if (root / "rare_drivers.csv").stat().st_size > 1 else None
+    shown = table.assign(**{c: table[c].map(lambda v: f"{v:.3g}") for c in ("p_fail", "ci_low", "ci_high", "cov")})
+    lines = [f"# Failure probability: {root.name}", "",
+             "P(limit_state < 0) per episode, estimated by rare-event sampling (`asal_batch.study.rare`); "
+             "`brute_force_episodes` is what plain Monte Carlo would need for the same CoV; "
+             "`reached = False` marks an upper bound (the failure level was not reached in `max_levels`).", "",
+             markdown_table(shown), ""]
+    for fig in ("failure_probability.png", "rare_levels.png"):
+        if (root / fig).exists():
+            lines += [f"![{fig}](../{fig})" if out.parent == root else f"![{fig}]({(root / fig).resolve()})", ""]
+    if drivers is not None and len(drivers):
+        lines += ["## What the most likely failure looks like", "",
+                  "The leading coordinates of the failing latent vector nearest the origin (`of = most_likely`) "
+                  "and of the mean failing vector (`of = mean`, less noisy in the coordinates that do not "
+                  "matter), in standard deviations of each input; `importance` is its share of the squared "
+                  "distance from the origin:", "",
+                  markdown_table(drivers[["point", "install", "of", "rank", "name", "value", "importance"]]
+                                 .assign(value=lambda d: d["value"].map(lambda v: f"{v:+.2f}"),
+                                         importance=lambda d: d["importance"].map(lambda v: f"{v:.2f}"))), ""]
+    path = out / "report.md"
+    path.write_text("\n".join(lines), encoding="utf-8")
+    return {"report.md": str(path)}

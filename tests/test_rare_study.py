@@ -1,0 +1,93 @@
+"""[rare_event] studies: the table's validation, and one simulator case against brute force.
+
+The simulator case is install 69 (a "less" install whose beam passes a
+pre-installed strut with 0.24 in of nominal clearance) with collision stops
+failing at once: failures are common enough (a few per hundred) that 204 plain
+episodes bound them, and subset simulation must agree with that bound.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from asal_batch.rare_event.result import clopper_pearson
+from asal_batch.study import StudyError, load_study
+from asal_batch.study.rare import RareEvent, parse_rare_event, rare_report, run_rare_event
+
+STUDY = """\
+[study]
+name = "rare"
+seed = 0
+episodes = 1
+installs = "69"
+
+[config]
+collision_recovery = "abort"
+
+[rare_event]
+{rare}
+"""
+
+
+def write(tmp_path, rare: str):
+    path = tmp_path / "rare.toml"
+    path.write_text(STUDY.format(rare=rare), encoding="utf-8")
+    return path
+
+
+@pytest.mark.parametrize("rare, expected", [
+    ('method = "importance"', "not a rare-event method"),
+    ("p0 = 0.7", "p0 = 0.7"),
+    ("episodes_per_level = 5", "episodes_per_level = 5"),
+    ("max_levels = 0", "max_levels = 0"),
+    ("levels = 3", "unknown key 'levels'"),
+    ('installs = "500"', "installs = '500'"),
+    ("episodes_per_level = 10\np0 = 0.05", "at least 1"),
+    ("episodes_per_level = 204\np0 = 0.1", "whole number"),
+])
+def test_bad_rare_event_table_is_named(tmp_path, rare, expected):
+    with pytest.raises(StudyError, match="rare_event") as info:
+        load_study(write(tmp_path, rare))
+    assert expected in str(info.value)
+
+
+def test_rare_event_table_round_trips(tmp_path):
+    study = load_study(write(tmp_path, 'method = "cross_entropy"\ninstalls = "69,73"\np0 = 0.2\n'
+                                       "episodes_per_level = 300\nmax_levels = 4\nfinal_episodes = 500"))
+    assert study.rare_event == RareEvent("cross_entropy", "69,73", 0.2, 300, 4, 500)
+    again = tmp_path / "again.toml"
+    again.write_text(study.to_toml(), encoding="utf-8")
+    assert load_study(again).rare_event == study.rare_event
+    assert parse_rare_event({}, "x") == RareEvent()
+
+
+def test_subset_simulation_agrees_with_brute_force_on_a_common_failure(tmp_path, plan, runner):
+    """Seed 0. Brute force: 204 plain episodes of install 69 (their Clopper-Pearson 95 %
+    interval); subset simulation with 200 episodes a level must overlap it, and its
+    failing episodes must be failures of the simulator (limit_state < 0)."""
+    from asal_batch.episode import EpisodeConfig
+    from asal_batch.runner import run_episodes
+
+    cfg = EpisodeConfig(collision_recovery="abort")
+    brute = run_episodes(plan, cfg, [69], 204, seed=0, batch_size=204, runner=runner)
+    k = int((~brute.success).sum())
+    lo, hi = clopper_pearson(k, len(brute), 0.95)
+    assert 0 < k < 60, k  # common enough to count, rare enough that the method has a level to climb
+    study = load_study(write(tmp_path, "episodes_per_level = 200\np0 = 0.1\nmax_levels = 4"))
+    out = tmp_path / "out"
+    res = run_rare_event(study, out, resume=False, log=lambda _: None, progress=False)
+    row = res["table"].iloc[0]
+    assert row.reached and row.install == 69
+    assert row.ci_low <= hi and row.ci_high >= lo, (row.p_fail, row.ci_low, row.ci_high, k, lo, hi)
+    fails = pd.read_parquet(out / "rare_failures.parquet")
+    assert len(fails) > 0 and (fails.limit_state < 0).all() and not fails.success.any()
+    assert any(c.startswith("u_") for c in fails.columns)
+    levels = pd.read_csv(out / "rare_levels.csv")
+    assert levels.threshold.iloc[-1] == 0.0 and np.all(np.diff(levels.threshold) < 0)
+    # Resume: nothing to run again, the same table.
+    again = run_rare_event(study, out, resume=True, log=lambda _: None, progress=False)
+    pd.testing.assert_frame_equal(again["table"], res["table"])
+    report = rare_report(out)["report.md"]
+    assert "| 69 |" in open(report, encoding="utf-8").read()
