@@ -77,7 +77,9 @@ def test_subset_simulation_agrees_with_brute_force_on_a_common_failure(tmp_path,
     assert 0 < k < 60, k  # common enough to count, rare enough that the method has a level to climb
     study = load_study(write(tmp_path, "episodes_per_level = 200\np0 = 0.1\nmax_levels = 4"))
     out = tmp_path / "out"
-    res = run_rare_event(study, out, resume=False, log=lambda _: None, progress=False)
+    # Every call padded to the 204 episodes of the brute-force run: no new compile of the
+    # approach and the grasp.
+    res = run_rare_event(study, out, resume=False, log=lambda _: None, progress=False, batch_shapes=(204,))
     row = res["table"].iloc[0]
     assert row.reached and row.install == 69
     assert row.ci_low <= hi and row.ci_high >= lo, (row.p_fail, row.ci_low, row.ci_high, k, lo, hi)
@@ -87,7 +89,7 @@ def test_subset_simulation_agrees_with_brute_force_on_a_common_failure(tmp_path,
     levels = pd.read_csv(out / "rare_levels.csv")
     assert levels.threshold.iloc[-1] == 0.0 and np.all(np.diff(levels.threshold) < 0)
     # Resume: nothing to run again, the same table.
-    again = run_rare_event(study, out, resume=True, log=lambda _: None, progress=False)
+    again = run_rare_event(study, out, resume=True, log=lambda _: None, progress=False, batch_shapes=(204,))
     pd.testing.assert_frame_equal(again["table"], res["table"])
     report = rare_report(out)["report.md"]
     assert "| 69 |" in open(report, encoding="utf-8").read()

@@ -39,6 +39,7 @@ import os
 from pathlib import Path
 
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 
 from asal_batch import constants as C
@@ -84,6 +85,12 @@ def _first_miss(g: K.CaptureGeometry, dirs: np.ndarray) -> np.ndarray:
     return np.where(first < len(steps), lo, SCAN_MAX)
 
 
+#: Tables shipped with the package: the geometries of the shipped studies and tests,
+#: measured with the MuJoCo version in their key (``benchmarks/capture_tables.py``
+#: writes them), so a first run of those studies builds none.
+SHIPPED_DIR = Path(__file__).resolve().parent / "capture_tables"
+
+
 def cache_dir() -> Path:
     """Folder of the tables on disk: ``$XDG_CACHE_HOME/asal_batch/capture``."""
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
@@ -92,7 +99,7 @@ def cache_dir() -> Path:
 
 def _cache_key(g: K.CaptureGeometry) -> str:
     spec = {"version": TABLE_VERSION, "grid": [N_THETA, N_PSI, SCAN_STEP, SCAN_MAX, BISECTIONS],
-            "geometry": dataclasses.asdict(g), "model": K.capture_xml(g)}
+            "geometry": dataclasses.asdict(g), "model": K.capture_xml(g), "mujoco": mujoco.__version__}
     return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:20]
 
 
@@ -102,12 +109,15 @@ def boundary_table(g: K.CaptureGeometry = K.CaptureGeometry()) -> np.ndarray:
 
     Measured with the C engine (the reference contact model) and cached per
     geometry in memory and on disk; a cache that cannot be written is skipped.
+    The tables shipped in :data:`SHIPPED_DIR` are read first.
     """
-    path = cache_dir() / f"{_cache_key(g)}.npy"
-    try:
-        return np.load(path)
-    except (OSError, ValueError):
-        pass
+    key = _cache_key(g)
+    path = cache_dir() / f"{key}.npy"
+    for known in (SHIPPED_DIR / f"{key}.npy", path):
+        try:
+            return np.load(known)
+        except (OSError, ValueError):
+            pass
     dirs = ray_directions().reshape(-1, 3)
     radius = _first_miss(g, dirs).reshape(N_THETA, N_PSI).astype(np.float32)
     try:

@@ -102,8 +102,13 @@ class EpisodeLimitState:
         return out
 
 
-def estimate(runner, cfg, spec: RareEvent, install: int, seed: int, point: int, backend: str):
+def estimate(runner, cfg, spec: RareEvent, install: int, seed: int, point: int, backend: str,
+             batch_shapes: tuple[int, ...] | None = None):
     """Run the rare-event method for one install and point.
+
+    ``batch_shapes``: the padded batch sizes of the calls (default: the chains of a
+    Markov step and a whole level, two compiles); one shape that an earlier run
+    compiled saves both (tests pass the shape of their other runs).
 
     Returns:
         ``(result, g)``: the :class:`~asal_batch.rare_event.RareEventResult` and the
@@ -112,7 +117,7 @@ def estimate(runner, cfg, spec: RareEvent, install: int, seed: int, point: int, 
     d = latent_dim(runner.table_np.influence.shape[-1])
     n = spec.episodes_per_level
     chains = max(1, int(round(n * spec.p0)))
-    g = EpisodeLimitState(runner, cfg, install, seed, point, backend, shapes=(chains, n))
+    g = EpisodeLimitState(runner, cfg, install, seed, point, backend, shapes=batch_shapes or (chains, n))
     rng_seed = int(seed) * 1_000_003 + 7919 * int(point) + int(install)
     if spec.method == "subset":
         result = R.subset_simulation(g, d, p0=spec.p0, n_per_level=n, max_levels=spec.max_levels, seed=rng_seed)
@@ -165,7 +170,8 @@ def load_unit(out: Path, point: int, install: int) -> dict | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
-def run_rare_event(study, out: str | os.PathLike, resume: bool, log, progress: bool | None = None) -> dict:
+def run_rare_event(study, out: str | os.PathLike, resume: bool, log, progress: bool | None = None,
+                   batch_shapes: tuple[int, ...] | None = None) -> dict:
     """Estimate every (point, install) of a ``[rare_event]`` study; write its files.
 
     Args:
@@ -174,6 +180,7 @@ def run_rare_event(study, out: str | os.PathLike, resume: bool, log, progress: b
         resume: Keep the finished units under ``out/rare`` and run the rest.
         log: Called with status lines.
         progress: Progress bar on stderr (None: on a terminal only).
+        batch_shapes: Padded batch sizes of the episode calls (see :func:`estimate`).
 
     Returns:
         ``{"table": failure_probability DataFrame, "paths": [...], "episodes": int}``.
@@ -211,7 +218,7 @@ def run_rare_event(study, out: str | os.PathLike, resume: bool, log, progress: b
             done = load_unit(out, point, install) if resume else None
             if done is None:
                 result, g = estimate(runner_of(configs[point]), configs[point], spec, install, study.seed, point,
-                                     study.backend)
+                                     study.backend, batch_shapes)
                 row = save_unit(out, point, install, result, g, names)
                 ran += row["episodes"]
                 log(f"{study.name}: point {point} install {install}: p_fail {row['p_fail']:.3g} "
