@@ -42,6 +42,7 @@ def write(tmp_path, rare: str):
     ("p0 = 0.7", "p0 = 0.7"),
     ("episodes_per_level = 5", "episodes_per_level = 5"),
     ("max_levels = 0", "max_levels = 0"),
+    ("episodes_per_level = 100000000000000000000", "from 10 to 1000000"),
     ("levels = 3", "unknown key 'levels'"),
     ('installs = "500"', "installs = '500'"),
     ("episodes_per_level = 10\np0 = 0.05", "at least 1"),

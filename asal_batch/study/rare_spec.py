@@ -15,6 +15,11 @@ from asal_batch.study.schema import StudyError
 METHODS = ("subset", "cross_entropy")
 #: Keys of ``[rare_event]``.
 KEYS = ("method", "installs", "p0", "episodes_per_level", "max_levels", "final_episodes")
+#: Largest ``episodes_per_level`` / ``final_episodes``. choice: 10^6, a level of a
+#: million episodes is hours on a workstation; a bigger number is a typo.
+MAX_EPISODES_PER_LEVEL = 1_000_000
+#: Most levels. choice: 30; at p0 = 0.1 that is 1e-30, far below anything physical.
+MAX_LEVELS = 30
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,10 +68,11 @@ def parse_rare_event(raw: Any, where: str) -> RareEvent:
     if isinstance(p0, bool) or not isinstance(p0, (int, float)) or not 0 < p0 <= 0.5:
         fail(f"p0 = {p0!r} must be a number in (0, 0.5]")
     ints = {}
-    for key, lo in (("episodes_per_level", 10), ("max_levels", 1), ("final_episodes", 10)):
+    for key, lo, hi in (("episodes_per_level", 10, MAX_EPISODES_PER_LEVEL), ("max_levels", 1, MAX_LEVELS),
+                        ("final_episodes", 10, MAX_EPISODES_PER_LEVEL)):
         v = raw.get(key, getattr(RareEvent, key))
-        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-            fail(f"{key} = {v!r} must be an integer >= {lo}")
+        if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+            fail(f"{key} = {v!r} must be an integer from {lo} to {hi}")
         ints[key] = v
     chains = ints["episodes_per_level"] * p0
     if method == "subset" and (chains < 1 or abs(chains - round(chains)) > 1e-9):
