@@ -133,7 +133,7 @@ def result_row(result, install: int, point: int, episodes: int) -> dict:
     brute = R.brute_force_episodes(p, cov) if p > 0 and math.isfinite(cov) and cov > 0 else math.nan
     return {"install": install, "point": point, "p_fail": p, "ci_low": float(result.ci_low),
             "ci_high": float(result.ci_high), "cov": cov, "episodes": int(episodes), "method": result.method,
-            "reached": bool(getattr(result, "reached", True)), "levels": len(result.levels),
+            "reached": bool(result.reached), "levels": len(result.levels),
             "brute_force_episodes": brute}
 
 
@@ -209,7 +209,7 @@ def run_rare_event(study, out: str | os.PathLike, resume: bool, log, progress: b
 
     names = latent_names(runner_of(configs[0]).table_np.influence.shape[-1])
     units = [(p, i) for p in range(len(configs)) for i in installs]
-    rows, t0, ran = [], time.perf_counter(), 0
+    t0, ran = time.perf_counter(), 0
     log(f"{study.name}: [rare_event] {spec.method}, {len(units)} units ({len(installs)} installs x "
         f"{len(configs)} points), {spec.episodes_per_level} episodes a level, backend {study.backend} -> {out}")
     bar = tqdm.tqdm(total=len(units), desc=study.name, unit="install", disable=None if progress is None else not progress)
@@ -224,9 +224,6 @@ def run_rare_event(study, out: str | os.PathLike, resume: bool, log, progress: b
                 log(f"{study.name}: point {point} install {install}: p_fail {row['p_fail']:.3g} "
                     f"[{row['ci_low']:.3g}, {row['ci_high']:.3g}], cov {row['cov']:.2f}, "
                     f"{row['episodes']} episodes{'' if row['reached'] else ' (upper bound)'}")
-            else:
-                row = done["row"]
-            rows.append(row)
             bar.update(1)
     finally:
         bar.close()

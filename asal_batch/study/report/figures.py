@@ -270,15 +270,27 @@ def _fig_truss(run: RunData, truss: pd.DataFrame, path: Path) -> None:
     fig.savefig(path)
 
 
+def _panel_grid(n: int):
+    """A figure of ``n`` index panels, three to a row, and its axes (flat)."""
+    ncol = min(3, n)
+    nrow = math.ceil(n / ncol)
+    fig = _figure(4.2 * ncol, 3.4 * nrow)
+    return fig, np.atleast_1d(fig.subplots(nrow, ncol)).ravel()
+
+
+def _finish_panels(axes, n: int) -> None:
+    """Hide the grid's unused panels; the legend goes on the first."""
+    for ax in axes[n:]:
+        ax.set_visible(False)
+    axes[0].legend(fontsize=6)
+
+
 def _fig_sensitivity(table: pd.DataFrame, path: Path) -> bool:
     outs = [o for o in table["output"].unique() if table.loc[table["output"] == o, "S1"].notna().any()]
     outs = outs[:MAX_SENSITIVITY_PANELS]
     if not outs:
         return False
-    ncol = min(3, len(outs))
-    nrow = math.ceil(len(outs) / ncol)
-    fig = _figure(4.2 * ncol, 3.4 * nrow)
-    axes = np.atleast_1d(fig.subplots(nrow, ncol)).ravel()
+    fig, axes = _panel_grid(len(outs))
     for ax, out in zip(axes, outs):
         g = table[table["output"] == out]
         x = np.arange(len(g))
@@ -290,9 +302,7 @@ def _fig_sensitivity(table: pd.DataFrame, path: Path) -> bool:
         r2 = g["R2"].iloc[0]
         ax.set_title(f"{out}" + (f" (R^2 {r2:.2f})" if math.isfinite(r2) else ""), fontsize=9)
         ax.grid(alpha=0.3, axis="y")
-    for ax in axes[len(outs):]:
-        ax.set_visible(False)
-    axes[0].legend(fontsize=6)
+    _finish_panels(axes, len(outs))
     fig.suptitle("first-order sensitivity indices from the study points", fontsize=10)
     fig.savefig(path)
     return True
@@ -307,10 +317,7 @@ def _fig_sobol(table: pd.DataFrame, path: Path) -> bool:
     outs = [o for o, g in table.groupby("output", sort=False) if drawn(g)][:MAX_SENSITIVITY_PANELS]
     if not outs:
         return False
-    ncol = min(3, len(outs))
-    nrow = math.ceil(len(outs) / ncol)
-    fig = _figure(4.2 * ncol, 3.4 * nrow)
-    axes = np.atleast_1d(fig.subplots(nrow, ncol)).ravel()
+    fig, axes = _panel_grid(len(outs))
     for ax, out in zip(axes, outs):
         g = table[table["output"] == out]
         x = np.arange(len(g))
@@ -329,9 +336,7 @@ def _fig_sobol(table: pd.DataFrame, path: Path) -> bool:
         ax.set_ylim(max(lo, min(-0.05, np.nanmin(ends))), min(hi, max(1.05, np.nanmax(ends))))
         ax.set_title(out + (" (axis clipped)" if clipped else ""), fontsize=9)
         ax.grid(alpha=0.3, axis="y")
-    for ax in axes[len(outs):]:
-        ax.set_visible(False)
-    axes[0].legend(fontsize=6)
+    _finish_panels(axes, len(outs))
     fig.suptitle("Sobol' indices of the Saltelli design (SALib), 95 % bootstrap intervals", fontsize=10)
     fig.savefig(path)
     return True
