@@ -16,6 +16,7 @@ from asal_batch.rare_event import (
     brute_force_episodes,
     cross_entropy,
     monte_carlo,
+    run_lockstep,
     subset_simulation,
 )
 
@@ -265,3 +266,47 @@ def test_monte_carlo_and_brute_force_episodes():
     for p, cov in [(0.0, 0.1), (1.0, 0.1), (0.1, 0.0), (0.1, math.inf)]:
         with pytest.raises(ValueError):
             brute_force_episodes(p, cov)
+
+
+def test_lockstep_gives_each_estimate_its_own_result_in_shared_batches():
+    """Three subset simulations (betas 3, 3.5, 4; seeds 1-3) and one cross-entropy run in
+    lockstep: each result equals the same estimate run alone (exactly: the same calls
+    of g), and every round is one evaluation of all the estimates still running, so
+    the rounds are as many as the longest estimate's calls, not their sum."""
+    betas = (3.0, 3.5, 4.0)
+
+    def subset_task(k):
+        return lambda g: subset_simulation(g, D, n_per_level=500, seed=k + 1)
+
+    alone, calls_alone = [], []
+    for k, b in enumerate(betas):
+        c = Counting(linear(b))
+        alone.append(subset_simulation(c, D, n_per_level=500, seed=k + 1))
+        calls_alone.append(len(c.sizes))
+    alone.append(cross_entropy(linear(BETA), D, seed=0))
+    rounds = []
+
+    def evaluate_many(batch):
+        rounds.append(sorted(batch))
+        gs = [linear(b) for b in betas] + [linear(BETA)]
+        return {i: gs[i](u) for i, u in batch.items()}
+
+    tasks = [subset_task(k) for k in range(3)] + [lambda g: cross_entropy(g, D, seed=0)]
+    done = []
+    together = run_lockstep(tasks, evaluate_many, on_done=lambda i, r: done.append(i))
+    for a, b in zip(alone, together):
+        assert a.p_fail == b.p_fail and a.cov == b.cov and a.evaluations == b.evaluations
+    assert sorted(done) == [0, 1, 2, 3]
+    assert len(rounds) < sum(calls_alone) and rounds[0] == [0, 1, 2, 3]
+
+
+def test_lockstep_stops_every_estimate_when_one_fails():
+    """An estimate whose g raises stops the run with that error, not a hang."""
+    def evaluate_many(batch):
+        if 1 in batch:
+            raise FloatingPointError("simulator blew up")
+        return {i: linear(3.0)(u) for i, u in batch.items()}
+
+    tasks = [lambda g: subset_simulation(g, D, n_per_level=200, seed=0)] * 2
+    with pytest.raises(FloatingPointError, match="blew up"):
+        run_lockstep(tasks, evaluate_many)

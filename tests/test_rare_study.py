@@ -14,7 +14,8 @@ import pytest
 
 from asal_batch.rare_event.result import clopper_pearson
 from asal_batch.study import StudyError, load_study
-from asal_batch.study.rare import RareEvent, parse_rare_event, rare_report, run_rare_event
+from asal_batch.study.sweep import point_configs
+from asal_batch.study.rare import RareEvent, estimate, parse_rare_event, rare_report, run_rare_event
 
 STUDY = """\
 [study]
@@ -76,19 +77,25 @@ def test_subset_simulation_agrees_with_brute_force_on_a_common_failure(tmp_path,
     k = int((~brute.success).sum())
     lo, hi = clopper_pearson(k, len(brute), 0.95)
     assert 0 < k < 60, k  # common enough to count, rare enough that the method has a level to climb
-    study = load_study(write(tmp_path, "episodes_per_level = 200\np0 = 0.1\nmax_levels = 4"))
+    study = load_study(write(tmp_path, 'episodes_per_level = 200\np0 = 0.1\nmax_levels = 4\ninstalls = "69,73"'))
     out = tmp_path / "out"
     # Every call padded to the 204 episodes of the brute-force run: no new compile of the
     # approach and the grasp.
     res = run_rare_event(study, out, resume=False, log=lambda _: None, progress=False, batch_shapes=(204,))
     row = res["table"].iloc[0]
+    # Install 73 ran in lockstep with 69 (their Markov steps shared batches); 69's estimate is
+    # exactly the one it gets alone.
+    assert list(res["table"].install) == [69, 73]
+    alone, _ = estimate(runner, point_configs(study)[0], study.rare_event, 69, study.seed, 0, study.backend, (204,))
+    assert (alone.p_fail, alone.cov, alone.evaluations) == (row.p_fail, row["cov"], row.episodes)
     assert row.reached and row.install == 69
     assert row.ci_low <= hi and row.ci_high >= lo, (row.p_fail, row.ci_low, row.ci_high, k, lo, hi)
     fails = pd.read_parquet(out / "rare_failures.parquet")
     assert len(fails) > 0 and (fails.limit_state < 0).all() and not fails.success.any()
     assert any(c.startswith("u_") for c in fails.columns)
     levels = pd.read_csv(out / "rare_levels.csv")
-    assert levels.threshold.iloc[-1] == 0.0 and np.all(np.diff(levels.threshold) < 0)
+    for _, lv in levels.groupby("install"):
+        assert lv.threshold.iloc[-1] == 0.0 and np.all(np.diff(lv.threshold) < 0)
     # Resume: nothing to run again, the same table.
     again = run_rare_event(study, out, resume=True, log=lambda _: None, progress=False, batch_shapes=(204,))
     pd.testing.assert_frame_equal(again["table"], res["table"])

@@ -12,6 +12,8 @@ at a time.
   Gaussian density (mean shift by default); cheapest near one design point.
 * :func:`monte_carlo`: plain Monte Carlo with the exact binomial interval, the
   reference; :func:`brute_force_episodes` says what it would cost for a given CoV.
+* :func:`run_lockstep`: several estimates at once, each round of their ``g`` calls
+  merged into one batch (one install's Markov step is a few dozen episodes).
 
 All return a :class:`RareEventResult` (estimate, interval, CoV, evaluations,
 per-level records, the failures found and the most likely one, whose
@@ -21,9 +23,10 @@ batch of simulator episodes, but the estimators do not care.
 """
 
 from asal_batch.rare_event.cross_entropy import cross_entropy
+from asal_batch.rare_event.lockstep import LockstepAborted, run_lockstep
 from asal_batch.rare_event.monte_carlo import brute_force_episodes, monte_carlo
 from asal_batch.rare_event.result import Driver, LevelRecord, RareEventResult
 from asal_batch.rare_event.subset import subset_simulation
 
-__all__ = ["Driver", "LevelRecord", "RareEventResult", "brute_force_episodes", "cross_entropy",
-           "monte_carlo", "subset_simulation"]
+__all__ = ["Driver", "LevelRecord", "LockstepAborted", "RareEventResult", "brute_force_episodes",
+           "cross_entropy", "monte_carlo", "run_lockstep", "subset_simulation"]

@@ -33,6 +33,11 @@ outcome rows with their latent vectors), ``rare_levels.csv`` and
 and the figures ``failure_probability.png`` and ``rare_levels.png``. Each
 finished (point, install) is kept under ``rare/``, so ``--resume`` goes on
 where an interrupted run stopped.
+
+All installs of a study point run in lockstep (:func:`estimate_installs`,
+:func:`asal_batch.rare_event.run_lockstep`): one install's Markov step is a few
+dozen episodes, so the steps of every install share batches of up to the
+study's ``batch_size``; each estimate is exactly what it would be alone.
 """
 
 from __future__ import annotations
@@ -55,8 +60,8 @@ from asal_batch.study.rare_spec import KEYS, METHODS, RareEvent, parse_rare_even
 from asal_batch.study.sweep import point_configs
 from asal_batch.tables import markdown_table
 
-__all__ = ["EPISODE_BASE", "KEYS", "METHODS", "N_DRIVERS", "EpisodeLimitState", "RareEvent", "estimate",
-           "parse_rare_event", "rare_report", "run_rare_event"]
+__all__ = ["EPISODE_BASE", "KEYS", "METHODS", "N_DRIVERS", "EpisodeLimitState", "RareEvent", "default_shapes",
+           "estimate", "estimate_installs", "parse_rare_event", "rare_report", "run_rare_event"]
 
 #: Episode indices of rare-event evaluations start here (their keys draw the sensor
 #: noise); choice: 2^24, past any plain study's episodes (at most 10^6 a point).
@@ -66,40 +71,103 @@ N_DRIVERS = 8
 
 
 class EpisodeLimitState:
-    """``g(u)`` of one install at one study point: a batch of episodes from latent vectors.
+    """``g(u)`` of one install at one study point: episodes from latent vectors.
 
-    Calls are padded to one of a few fixed batch shapes (one compile each), and
-    every evaluated episode gets a fresh episode index (fresh sensor noise).
-    The outcome rows of failing episodes are kept with their latent vectors.
+    Every evaluated episode gets a fresh episode index (fresh sensor noise), and
+    the outcome rows of failing episodes are kept with their latent vectors.
+    Called alone it runs its own batches (padded to one of a few fixed shapes,
+    one compile each); in :func:`estimate_installs` the calls of every install of
+    a point are merged into shared batches by :class:`_PointBatches`.
     """
 
     def __init__(self, runner, cfg, install: int, seed: int, point: int, backend: str, shapes: tuple[int, ...]):
-        self.runner, self.cfg, self.row = runner, cfg, install - 1
+        self.runner, self.cfg, self.row, self.install = runner, cfg, install - 1, install
         self.seed, self.point, self.backend = seed, point, backend
         self.shapes = tuple(sorted(set(shapes)))
         self.count = 0
         self.failures: list[pd.DataFrame] = []
 
     def __call__(self, u: np.ndarray) -> np.ndarray:
-        u = np.asarray(u, np.float32)
-        out = np.empty(len(u))
+        return _PointBatches(self.runner, self.cfg, self.seed, self.point, self.backend, self.shapes,
+                             [self])({0: u})[0]
+
+    def take(self, n: int) -> np.ndarray:
+        """The episode indices of the next ``n`` evaluations (each a fresh sensor-noise key)."""
+        episodes = EPISODE_BASE + self.count + np.arange(n, dtype=np.int64)
+        self.count += n
+        return episodes
+
+    def absorb(self, u: np.ndarray, df: pd.DataFrame) -> np.ndarray:
+        """The limit state of evaluated rows ``df`` (of latent vectors ``u``); keeps the failures."""
+        ls = df["limit_state"].to_numpy(float)
+        bad = ls < 0
+        if bad.any():
+            lat = latent_frame(u[bad], self.runner.table_np.influence.shape[-1])
+            self.failures.append(pd.concat([df[bad].reset_index(drop=True), lat], axis=1))
+        return ls
+
+
+class _PointBatches:
+    """Evaluates the ``g`` calls of several installs of one study point as shared batches.
+
+    ``{i: u_i}`` -> ``{i: g_i}``: the rows of every call, in increasing ``i``, cut
+    into batches of at most the largest shape, each padded to the smallest shape
+    that holds it (the padding repeats the last row and is dropped).
+    """
+
+    def __init__(self, runner, cfg, seed: int, point: int, backend: str, shapes: tuple[int, ...],
+                 states: list[EpisodeLimitState], on_batch=None):
+        self.runner, self.cfg, self.seed, self.point, self.backend = runner, cfg, seed, point, backend
+        self.shapes = tuple(sorted(set(shapes)))
+        self.states, self.on_batch = states, on_batch
+
+    def __call__(self, calls: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+        ids = sorted(calls)
+        us = [np.asarray(calls[i], np.float32) for i in ids]
+        sizes = [len(u) for u in us]
+        u = np.concatenate(us)
+        rows = np.concatenate([np.full(n, self.states[i].row, np.int32) for i, n in zip(ids, sizes)])
+        episodes = np.concatenate([self.states[i].take(n) for i, n in zip(ids, sizes)])
+        frames = []
         for start in range(0, len(u), self.shapes[-1]):
-            chunk = u[start:start + self.shapes[-1]]
-            n = len(chunk)
+            stop = min(start + self.shapes[-1], len(u))
+            n = stop - start
             size = next(s for s in self.shapes if s >= n)
-            padded = np.concatenate([chunk, np.repeat(chunk[-1:], size - n, axis=0)]) if size > n else chunk
-            episodes = EPISODE_BASE + self.count + np.arange(size, dtype=np.int64)
-            df = self.runner.run_latent_batch(self.cfg, np.full(size, self.row, np.int32),
-                                              episodes.astype(np.int32), padded, self.seed, self.point,
-                                              self.backend).iloc[:n]
-            self.count += size
-            ls = df["limit_state"].to_numpy(float)
-            out[start:start + n] = ls
-            bad = ls < 0
-            if bad.any():
-                lat = latent_frame(chunk[bad], self.runner.table_np.influence.shape[-1])
-                self.failures.append(pd.concat([df[bad].reset_index(drop=True), lat], axis=1))
+            pick = np.concatenate([np.arange(start, stop), np.full(size - n, stop - 1)])
+            frames.append(self.runner.run_latent_batch(self.cfg, rows[pick], episodes[pick].astype(np.int32),
+                                                       u[pick], self.seed, self.point, self.backend).iloc[:n])
+            if self.on_batch is not None:
+                self.on_batch(n)
+        df = pd.concat(frames, ignore_index=True)
+        out, at = {}, 0
+        for i, n, ui in zip(ids, sizes, us):
+            out[i] = self.states[i].absorb(ui, df.iloc[at:at + n].reset_index(drop=True))
+            at += n
         return out
+
+
+def default_shapes(spec: RareEvent, installs: int, batch_size: int) -> tuple[int, ...]:
+    """The padded batch sizes of a point's calls: one Markov step of one install's chains,
+    one level of one install, and the step of all ``installs`` (at most ``batch_size``)."""
+    chains = max(1, int(round(spec.episodes_per_level * spec.p0)))
+    cap = max(1, int(batch_size))
+    whole = min(installs * chains, cap)
+    if whole >= chains:
+        whole -= whole % chains  # whole Markov steps of several installs a batch
+    return tuple(sorted({min(chains, cap), min(spec.episodes_per_level, cap), max(whole, 1)}))
+
+
+def _method(spec: RareEvent, g, d: int, rng_seed: int):
+    if spec.method == "subset":
+        return R.subset_simulation(g, d, p0=spec.p0, n_per_level=spec.episodes_per_level,
+                                   max_levels=spec.max_levels, seed=rng_seed)
+    return R.cross_entropy(g, d, rho=spec.p0, n_per_level=spec.episodes_per_level, n_final=spec.final_episodes,
+                           max_levels=spec.max_levels, seed=rng_seed)
+
+
+def _rng_seed(seed: int, point: int, install: int) -> int:
+    """The estimator's seed of one (point, install): independent of which others run with it."""
+    return int(seed) * 1_000_003 + 7919 * int(point) + int(install)
 
 
 def estimate(runner, cfg, spec: RareEvent, install: int, seed: int, point: int, backend: str,
@@ -115,16 +183,35 @@ def estimate(runner, cfg, spec: RareEvent, install: int, seed: int, point: int, 
         :class:`EpisodeLimitState` (its failing episodes and the episodes it ran).
     """
     d = latent_dim(runner.table_np.influence.shape[-1])
-    n = spec.episodes_per_level
-    chains = max(1, int(round(n * spec.p0)))
-    g = EpisodeLimitState(runner, cfg, install, seed, point, backend, shapes=batch_shapes or (chains, n))
-    rng_seed = int(seed) * 1_000_003 + 7919 * int(point) + int(install)
-    if spec.method == "subset":
-        result = R.subset_simulation(g, d, p0=spec.p0, n_per_level=n, max_levels=spec.max_levels, seed=rng_seed)
-    else:
-        result = R.cross_entropy(g, d, rho=spec.p0, n_per_level=n, n_final=spec.final_episodes,
-                                 max_levels=spec.max_levels, seed=rng_seed)
-    return result, g
+    g = EpisodeLimitState(runner, cfg, install, seed, point, backend,
+                          shapes=batch_shapes or default_shapes(spec, 1, spec.episodes_per_level))
+    return _method(spec, g, d, _rng_seed(seed, point, install)), g
+
+
+def estimate_installs(runner, cfg, spec: RareEvent, installs: list[int], seed: int, point: int, backend: str,
+                      batch_shapes: tuple[int, ...], on_done=None, on_batch=None):
+    """Run the rare-event method for several installs of one point in lockstep.
+
+    Each install's estimate runs as in :func:`estimate` (the same seed, the same
+    episode indices, so the same result but for the batch it shared), and every
+    round of their calls is one set of batches of ``batch_shapes``
+    (:func:`asal_batch.rare_event.run_lockstep`): a Markov step of 30 chains
+    becomes a batch of 30 chains of every install.
+
+    Args:
+        on_done: ``(install, result, g)`` as each install finishes (to save it).
+        on_batch: Called with the episodes of every batch run (a progress bar).
+
+    Returns:
+        ``[(result, g)]`` per install, in order.
+    """
+    d = latent_dim(runner.table_np.influence.shape[-1])
+    states = [EpisodeLimitState(runner, cfg, i, seed, point, backend, batch_shapes) for i in installs]
+    batches = _PointBatches(runner, cfg, seed, point, backend, batch_shapes, states, on_batch)
+    tasks = [lambda g, i=i: _method(spec, g, d, _rng_seed(seed, point, i)) for i in installs]
+    done = None if on_done is None else (lambda k, result: on_done(installs[k], result, states[k]))
+    results = R.run_lockstep(tasks, batches, on_done=done)
+    return list(zip(results, states))
 
 
 def result_row(result, install: int, point: int, episodes: int) -> dict:
@@ -180,7 +267,8 @@ def run_rare_event(study, out: str | os.PathLike, resume: bool, log, progress: b
         resume: Keep the finished units under ``out/rare`` and run the rest.
         log: Called with status lines.
         progress: Progress bar on stderr (None: on a terminal only).
-        batch_shapes: Padded batch sizes of the episode calls (see :func:`estimate`).
+        batch_shapes: Padded batch sizes of the episode calls (default:
+            :func:`default_shapes` with the study's ``batch_size``).
 
     Returns:
         ``{"table": failure_probability DataFrame, "paths": [...], "episodes": int}``.
@@ -209,28 +297,45 @@ def run_rare_event(study, out: str | os.PathLike, resume: bool, log, progress: b
 
     names = latent_names(runner_of(configs[0]).table_np.influence.shape[-1])
     units = [(p, i) for p in range(len(configs)) for i in installs]
+    todo = [(p, i) for p, i in units if not (resume and load_unit(out, p, i) is not None)]
     t0, ran = time.perf_counter(), 0
     log(f"{study.name}: [rare_event] {spec.method}, {len(units)} units ({len(installs)} installs x "
-        f"{len(configs)} points), {spec.episodes_per_level} episodes a level, backend {study.backend} -> {out}")
-    bar = tqdm.tqdm(total=len(units), desc=study.name, unit="install", disable=None if progress is None else not progress)
+        f"{len(configs)} points, {len(units) - len(todo)} already done), {spec.episodes_per_level} episodes "
+        f"a level, every install of a point in lockstep, backend {study.backend} -> {out}")
+    bar = tqdm.tqdm(total=len(todo) * _most_episodes(spec), desc=study.name, unit="episode",
+                    disable=None if progress is None else not progress)
+
+    def finished(point, install, result, g):
+        nonlocal ran
+        row = save_unit(out, point, install, result, g, names)
+        ran += row["episodes"]
+        log(f"{study.name}: point {point} install {install}: p_fail {row['p_fail']:.3g} "
+            f"[{row['ci_low']:.3g}, {row['ci_high']:.3g}], cov {row['cov']:.2f}, "
+            f"{row['episodes']} episodes{'' if row['reached'] else ' (upper bound)'}")
+
     try:
-        for point, install in units:
-            done = load_unit(out, point, install) if resume else None
-            if done is None:
-                result, g = estimate(runner_of(configs[point]), configs[point], spec, install, study.seed, point,
-                                     study.backend, batch_shapes)
-                row = save_unit(out, point, install, result, g, names)
-                ran += row["episodes"]
-                log(f"{study.name}: point {point} install {install}: p_fail {row['p_fail']:.3g} "
-                    f"[{row['ci_low']:.3g}, {row['ci_high']:.3g}], cov {row['cov']:.2f}, "
-                    f"{row['episodes']} episodes{'' if row['reached'] else ' (upper bound)'}")
-            bar.update(1)
+        for point in range(len(configs)):
+            group = [i for p, i in todo if p == point]
+            if not group:
+                continue
+            shapes = batch_shapes or default_shapes(spec, len(group), study.batch_size)
+            estimate_installs(runner_of(configs[point]), configs[point], spec, group, study.seed, point,
+                              study.backend, shapes, on_done=lambda i, r, g, p=point: finished(p, i, r, g),
+                              on_batch=bar.update)
     finally:
         bar.close()
     paths = write_rare_outputs(out, units)
     table = pd.read_csv(out / "failure_probability.csv")
     log(f"{study.name}: {ran} episodes run in {time.perf_counter() - t0:.1f} s")
     return {"table": table, "paths": paths, "episodes": int(table["episodes"].sum())}
+
+
+def _most_episodes(spec: RareEvent) -> int:
+    """The most episodes one unit can cost (every level used): the progress bar's total."""
+    n = spec.episodes_per_level
+    if spec.method == "subset":
+        return n + (spec.max_levels - 1) * (n - max(1, int(round(n * spec.p0))))
+    return spec.max_levels * n + spec.final_episodes
 
 
 def _installs(spec: str, plan, study) -> list[int]:
