@@ -242,3 +242,35 @@ def test_study_hash_mismatch_fails_on_the_worker(study_path, cluster, tmp_path):
     job = D.PartJob(study.to_toml(), "0" * 64, 4, str(tmp_path))
     with pytest.raises(D.ClusterError, match="worker failed on point 0, batch 1: .*resolves the study to hash"):
         cluster.run_parts(job, [(0, 1)], on_part=lambda meta: None)
+
+
+#: A [rare_event] study of two installs with collision stops failing at once (a few
+#: failures in a hundred): tiny levels, every call padded to the 4-episode batch the
+#: cluster's workers already compiled for TINY.
+RARE = ('[study]\nname = "drare"\ninstalls = "69,73"\nepisodes = 1\nbatch_size = 4\nbackend = "mjx"\nseed = 0\n'
+        '[config]\ncollision_recovery = "abort"\n'
+        '[rare_event]\nmethod = "subset"\np0 = 0.1\nepisodes_per_level = 20\nmax_levels = 2\n')
+
+
+def test_rare_event_on_the_cluster_equals_the_in_process_run(cluster, tmp_path):
+    """The two installs run as one lockstep group here and as one group per worker on the
+    cluster; each install's estimate, failures and levels are the same either way."""
+    from asal_batch.study.rare import run_rare_event
+
+    path = tmp_path / "drare.toml"
+    path.write_text(RARE, encoding="utf-8")
+    study = load_study(path)
+    here = run_rare_event(study, tmp_path / "here", resume=False, log=lambda _: None, progress=False,
+                          batch_shapes=(4,))
+    lines = []
+    there = run_rare_event(study, tmp_path / "there", resume=False, log=lines.append, progress=False,
+                           batch_shapes=(4,), cluster=cluster)
+    assert any("local Dask cluster of 2 worker processes" in line for line in lines), lines
+    pd.testing.assert_frame_equal(here["table"], there["table"])
+    assert list(there["table"].install) == [69, 73]
+    for name in ("rare_levels.csv", "rare_drivers.csv"):
+        pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "here" / name), pd.read_csv(tmp_path / "there" / name))
+    # Both units were saved by the workers: a resume on the cluster runs nothing.
+    again = run_rare_event(study, tmp_path / "there", resume=True, log=lines.append, progress=False,
+                           batch_shapes=(4,), cluster=cluster)
+    assert "2 already done" in lines[-2] and again["episodes"] == there["episodes"], lines[-2:]

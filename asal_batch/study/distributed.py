@@ -71,6 +71,9 @@ WORKER_WAIT_S = 30.0
 MAX_LOCAL_WORKERS = 256
 #: Scheduler address schemes Dask distributed speaks.
 SCHEMES = ("tcp", "tls", "ucx", "ws", "wss")
+#: File of a ``[rare_event]`` results directory holding its study hash (a rare-event run
+#: has no result store, so no manifest for the workers to check).
+RARE_MARKER = "rare_job.json"
 #: How to install the optional dependency.
 INSTALL_HINT = 'pip install -e ".[cluster]" (or pip install "dask[distributed]")'
 
@@ -268,12 +271,44 @@ def _runner(script, gravity_scale: float, study=None):
         return _RUNNERS[key]
 
 
-def _check_root(job: PartJob) -> None:
+def job_study(job: PartJob):
+    """A task's study, rebuilt from the job's TOML and checked against the client's hash,
+    and the run's results directory checked as this worker sees it.
+
+    Returns:
+        ``(study, installs, configs)``: the :class:`~asal_batch.study.config.Study`,
+        its install numbers and its point configurations (cached per process).
+
+    Raises:
+        ClusterError: As :func:`run_part`.
+    """
+    loaded = _load(job)
+    if loaded.digest != job.study_hash:
+        raise ClusterError(f"worker on {socket.gethostname()} resolves the study to hash {loaded.digest[:12]}, "
+                           f"the client to {job.study_hash[:12]}: install the same asal_batch on every worker "
+                           "and keep the assembly script on the shared filesystem")
+    _check_root(job, RARE_MARKER if loaded.study.rare_event is not None else MANIFEST)
+    return loaded.study, loaded.installs, loaded.configs
+
+
+def job_runner(study, cfg):
+    """The worker process's cached :class:`~asal_batch.runner.Runner` of a point's plan."""
+    return _runner(study.script, cfg.gravity_scale, study)
+
+
+def write_rare_marker(root: str, digest: str) -> None:
+    """Mark a ``[rare_event]`` results directory with its study hash (what tasks check)."""
+    os.makedirs(root, exist_ok=True)
+    with open(os.path.join(root, RARE_MARKER), "w", encoding="utf-8") as fh:
+        json.dump({"study_hash": digest}, fh)
+
+
+def _check_root(job: PartJob, marker: str = MANIFEST) -> None:
     """The results directory must be the run's, seen from this worker (a shared filesystem)."""
     if (job.root, job.study_hash) in _ROOTS:
         return
     try:
-        with open(os.path.join(job.root, MANIFEST), encoding="utf-8") as fh:
+        with open(os.path.join(job.root, marker), encoding="utf-8") as fh:
             held = json.load(fh).get("study_hash")
     except (OSError, ValueError) as exc:
         raise ClusterError(f"worker on {socket.gethostname()} cannot read the run's manifest in {job.root} "
@@ -310,16 +345,10 @@ def run_part(job: PartJob, point: int, batch: int) -> dict:
 
 
 def _run_part(job: PartJob, point: int, batch: int) -> dict:
-    loaded = _load(job)
-    if loaded.digest != job.study_hash:
-        raise ClusterError(f"worker on {socket.gethostname()} resolves the study to hash {loaded.digest[:12]}, "
-                           f"the client to {job.study_hash[:12]}: install the same asal_batch on every worker "
-                           "and keep the assembly script on the shared filesystem")
-    _check_root(job)
-    study = loaded.study
-    cfg = loaded.configs[point]
-    inst, eps, k = part_inputs(loaded.installs, study.episodes, job.batch_size, batch)
-    df = _runner(study.script, cfg.gravity_scale, study).run_batch(cfg, inst, eps, study.seed, point, study.backend)
+    study, installs, configs = job_study(job)
+    cfg = configs[point]
+    inst, eps, k = part_inputs(installs, study.episodes, job.batch_size, batch)
+    df = job_runner(study, cfg).run_batch(cfg, inst, eps, study.seed, point, study.backend)
     return write_part_file(job.root, point, batch, df.iloc[:k].reset_index(drop=True))
 
 
@@ -442,25 +471,41 @@ class StudyCluster:
             ClusterError: At the first failed task, naming its point and batch and
                 the worker's exception, in one line.
         """
+        calls = [(f"p{point:05d}-b{batch:05d}", f"point {point}, batch {batch}", (job, point, batch))
+                 for point, batch in parts]
+        return self.run_calls(run_part, calls, on_part)
+
+    def run_calls(self, fn: Callable, calls: Iterable[tuple[str, str, tuple]], on_result: Callable[[Any], None]) -> int:
+        """Run ``fn(*args)`` on the cluster for every call; hand each result to ``on_result``.
+
+        Args:
+            fn: A module-level function the workers can import.
+            calls: ``(key, what, args)``: a short unique task key, the words that
+                name the task in an error ("point 0, batch 3"), and its arguments.
+            on_result: Called in this process with each result, in completion order.
+
+        Returns:
+            The number of calls run.
+
+        Raises:
+            ClusterError: At the first failed task (the others are cancelled).
+        """
         distributed = import_distributed()
         token = uuid.uuid4().hex[:8]
         futures = {}
         done = 0
         try:
-            for point, batch in parts:
-                key = f"asal_batch-p{point:05d}-b{batch:05d}-{token}"
-                futures[self.client.submit(run_part, job, point, batch, key=key, pure=False)] = (point, batch)
+            for key, what, args in calls:
+                futures[self.client.submit(fn, *args, key=f"asal_batch-{key}-{token}", pure=False)] = what
             for fut in distributed.as_completed(list(futures), loop=self.client.loop):
-                point, batch = futures[fut]
+                what = futures[fut]
                 if fut.status == "error":
-                    raise ClusterError(f"a worker failed on point {point}, batch {batch}: "
-                                       f"{_one_line(fut.exception())}")
+                    raise ClusterError(f"a worker failed on {what}: {_one_line(fut.exception())}")
                 if fut.status != "finished":
-                    raise ClusterError(f"the task of point {point}, batch {batch} was {fut.status} "
-                                       "(did the scheduler stop?)")
-                meta = fut.result()
+                    raise ClusterError(f"the task of {what} was {fut.status} (did the scheduler stop?)")
+                result = fut.result()
                 fut.release()
-                on_part(meta)
+                on_result(result)
                 done += 1
         finally:
             left = [f for f in futures if not f.done()]

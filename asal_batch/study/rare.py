@@ -42,10 +42,12 @@ study's ``batch_size``; each estimate is exactly what it would be alone.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -55,13 +57,15 @@ import tqdm
 
 from asal_batch import rare_event as R
 from asal_batch.latent import latent_dim, latent_frame, latent_names
+from asal_batch.study import distributed as D
 from asal_batch.study.config import resolve_plan
 from asal_batch.study.rare_spec import KEYS, METHODS, RareEvent, parse_rare_event
+from asal_batch.study.store import study_hash
 from asal_batch.study.sweep import point_configs
 from asal_batch.tables import markdown_table
 
 __all__ = ["EPISODE_BASE", "KEYS", "METHODS", "N_DRIVERS", "EpisodeLimitState", "RareEvent", "default_shapes",
-           "estimate", "estimate_installs", "parse_rare_event", "rare_report", "run_rare_event"]
+           "estimate", "estimate_installs", "parse_rare_event", "rare_report", "run_rare_event", "run_rare_group"]
 
 #: Episode indices of rare-event evaluations start here (their keys draw the sensor
 #: noise); choice: 2^24, past any plain study's episodes (at most 10^6 a point).
@@ -258,7 +262,7 @@ def load_unit(out: Path, point: int, install: int) -> dict | None:
 
 
 def run_rare_event(study, out: str | os.PathLike, resume: bool, log, progress: bool | None = None,
-                   batch_shapes: tuple[int, ...] | None = None) -> dict:
+                   batch_shapes: tuple[int, ...] | None = None, cluster=None) -> dict:
     """Estimate every (point, install) of a ``[rare_event]`` study; write its files.
 
     Args:
@@ -269,6 +273,9 @@ def run_rare_event(study, out: str | os.PathLike, resume: bool, log, progress: b
         progress: Progress bar on stderr (None: on a terminal only).
         batch_shapes: Padded batch sizes of the episode calls (default:
             :func:`default_shapes` with the study's ``batch_size``).
+        cluster: A connected :class:`~asal_batch.study.distributed.StudyCluster`
+            (None: this process): each point's installs are split into one
+            lockstep group per worker, and every unit is the one a local run gives.
 
     Returns:
         ``{"table": failure_probability DataFrame, "paths": [...], "episodes": int}``.
@@ -295,39 +302,88 @@ def run_rare_event(study, out: str | os.PathLike, resume: bool, log, progress: b
                                                 noise_params=study.camera_model())
         return runners[cfg.gravity_scale]
 
-    names = latent_names(runner_of(configs[0]).table_np.influence.shape[-1])
     units = [(p, i) for p in range(len(configs)) for i in installs]
     todo = [(p, i) for p, i in units if not (resume and load_unit(out, p, i) is not None)]
     t0, ran = time.perf_counter(), 0
+    where = f"on {cluster.describe()}" if cluster is not None else f"backend {study.backend}"
     log(f"{study.name}: [rare_event] {spec.method}, {len(units)} units ({len(installs)} installs x "
         f"{len(configs)} points, {len(units) - len(todo)} already done), {spec.episodes_per_level} episodes "
-        f"a level, every install of a point in lockstep, backend {study.backend} -> {out}")
+        f"a level, the installs of a point in lockstep, {where} -> {out}")
     bar = tqdm.tqdm(total=len(todo) * _most_episodes(spec), desc=study.name, unit="episode",
                     disable=None if progress is None else not progress)
 
-    def finished(point, install, result, g):
+    def finished(row: dict) -> None:
         nonlocal ran
-        row = save_unit(out, point, install, result, g, names)
         ran += row["episodes"]
-        log(f"{study.name}: point {point} install {install}: p_fail {row['p_fail']:.3g} "
+        log(f"{study.name}: point {row['point']} install {row['install']}: p_fail {row['p_fail']:.3g} "
             f"[{row['ci_low']:.3g}, {row['ci_high']:.3g}], cov {row['cov']:.2f}, "
             f"{row['episodes']} episodes{'' if row['reached'] else ' (upper bound)'}")
 
     try:
-        for point in range(len(configs)):
-            group = [i for p, i in todo if p == point]
-            if not group:
-                continue
-            shapes = batch_shapes or default_shapes(spec, len(group), study.batch_size)
-            estimate_installs(runner_of(configs[point]), configs[point], spec, group, study.seed, point,
-                              study.backend, shapes, on_done=lambda i, r, g, p=point: finished(p, i, r, g),
-                              on_batch=bar.update)
+        if cluster is not None:
+            _run_on_cluster(cluster, study, out, todo, batch_shapes, finished, bar)
+        else:
+            names = latent_names(runner_of(configs[0]).table_np.influence.shape[-1])
+            for point in range(len(configs)):
+                group = [i for p, i in todo if p == point]
+                if group:
+                    estimate_installs(runner_of(configs[point]), configs[point], spec, group, study.seed, point,
+                                      study.backend, batch_shapes or default_shapes(spec, len(group), study.batch_size),
+                                      on_done=lambda i, r, g, p=point: finished(save_unit(out, p, i, r, g, names)),
+                                      on_batch=bar.update)
     finally:
         bar.close()
     paths = write_rare_outputs(out, units)
     table = pd.read_csv(out / "failure_probability.csv")
     log(f"{study.name}: {ran} episodes run in {time.perf_counter() - t0:.1f} s")
     return {"table": table, "paths": paths, "episodes": int(table["episodes"].sum())}
+
+
+def _run_on_cluster(cluster, study, out: Path, todo, batch_shapes, finished, bar) -> None:
+    """Run the units on a Dask cluster: each point's installs split into one lockstep group per
+    worker (:func:`run_rare_group`), each unit saved by its worker as it finishes."""
+    digest = study_hash(study, study.batch_size)
+    D.write_rare_marker(os.fspath(out), digest)
+    job = D.PartJob(study_toml=study.to_toml(), study_hash=digest, batch_size=study.batch_size,
+                    root=os.path.abspath(out))
+    workers = max(1, cluster.n_workers)
+    calls = []
+    for point in sorted({p for p, _ in todo}):
+        group = [i for p, i in todo if p == point]
+        for k, chunk in enumerate(np.array_split(np.array(group), min(workers, len(group)))):
+            installs = [int(i) for i in chunk]
+            calls.append((f"rare-p{point:05d}-g{k:03d}", f"point {point}, installs {installs[0]}-{installs[-1]}",
+                          (job, point, installs, batch_shapes)))
+
+    def on_result(rows: list[dict]) -> None:
+        for row in rows:
+            finished(row)
+            bar.update(row["episodes"])
+
+    cluster.run_calls(run_rare_group, calls, on_result)
+
+
+def run_rare_group(job, point: int, installs: list[int], batch_shapes: tuple[int, ...] | None = None) -> list[dict]:
+    """A cluster task: the estimates of several installs of one point, in lockstep.
+
+    The worker rebuilds the study from the job's TOML (checked against the client's
+    hash), takes its process's cached runner, and saves every unit into the shared
+    results directory as it finishes (so an interrupted run resumes from them).
+
+    Returns:
+        The units' ``failure_probability.csv`` rows.
+    """
+    # Whatever a task prints goes to stderr: a local worker shares the client's stdout.
+    with contextlib.redirect_stdout(sys.stderr):
+        study, _, configs = D.job_study(job)
+        cfg, spec = configs[point], study.rare_event
+        runner = D.job_runner(study, cfg)
+        names = latent_names(runner.table_np.influence.shape[-1])
+        rows: list[dict] = []
+        estimate_installs(runner, cfg, spec, list(installs), study.seed, point, study.backend,
+                          batch_shapes or default_shapes(spec, len(installs), study.batch_size),
+                          on_done=lambda i, r, g: rows.append(save_unit(Path(job.root), point, i, r, g, names)))
+        return rows
 
 
 def _most_episodes(spec: RareEvent) -> int:

@@ -295,12 +295,9 @@ def _run(study: Study, out, resume: bool, cluster, state: _RunState, log, progre
 
 def _run_rare(study: Study, out, resume: bool, cluster, log, progress) -> StudyRun:
     """A ``[rare_event]`` study: failure probabilities per install (:mod:`asal_batch.study.rare`)."""
-    if cluster is not None:
-        raise ValueError("[rare_event] studies run on this machine: --cluster is not supported for them yet "
-                         "(their levels are sequential; each level's batch already uses every core)")
     out = os.fspath(out) if out is not None else os.path.join(RESULTS_ROOT, study.name)
     t0 = time.perf_counter()
-    res = run_rare_event(study, out, resume, log, progress)
+    res = run_rare_event(study, out, resume, log, progress, cluster=cluster)
     table = res["table"]
     text = "failure probability per install (asal_batch.study.rare):\n" + table.to_string(index=False)
     _write_text(os.path.join(out, "study.toml"), study.to_toml())
