@@ -16,10 +16,14 @@ import math
 import numpy as np
 import pandas as pd
 import pytest
+from scipy import stats
 
 from asal_batch import cli
 from asal_batch.study import sensitivity as sens
 from asal_batch.study.config import load_study
+from asal_batch.study.report import figures as report_figures
+from asal_batch.study.report import tables as report_table_module
+from asal_batch.study.report.data import factor_label, failure_probability, mean_interval
 from asal_batch.study.report import (
     add_report_arguments,
     build_report,
@@ -125,7 +129,8 @@ def report(results):
 
 TABLES = ("success_by_point", "success_by_scenario", "installs", "failures", "interventions", "robot_time",
           "capture_margins", "paper_comparison", "sensitivity")
-FIGURES = ("success_vs_vee_groove_width_in", "success_vs_lighting", "heatmap_vee_groove_width_in__lighting",
+FIGURES = ("failure_workload_vs_vee_groove_width_in", "failure_workload_vs_lighting",
+           "heatmap_vee_groove_width_in__lighting",
            "success_by_scenario", "capture_margin", "capture_consumption", "sensitivity")
 
 
@@ -167,6 +172,169 @@ def test_success_per_point_has_the_wilson_intervals_of_the_counts(report):
             assert row.ci_high_pct == pytest.approx(100 * hi, abs=1e-3)
     assert t.loc[0, "success_pct"] == pytest.approx(50.0)
     assert t.loc[0, "confirm_per_episode"] == pytest.approx(1 / 40)
+
+
+def _exact_interval(k: int, n: int) -> tuple[float, float]:
+    """Clopper-Pearson from the beta quantiles, written out here independently of the package."""
+    lo = 0.0 if k == 0 else stats.beta.ppf(0.025, k, n - k + 1)
+    hi = 1.0 if k == n else stats.beta.ppf(0.975, k + 1, n - k)
+    return lo, hi
+
+
+def test_success_per_point_carries_failure_probability_and_workload(report):
+    _, out = report
+    t = pd.read_csv(out / "tables/success_by_point.csv")
+    n = 40
+    for row in t.itertuples():
+        k = n - row.successes
+        lo, hi = _exact_interval(k, n)
+        assert row.failures == k
+        assert row.p_fail == pytest.approx(k / n)
+        assert (row.p_fail_ci_low, row.p_fail_ci_high) == pytest.approx((lo, hi), abs=1e-12)
+        assert row.p_fail_upper == pytest.approx(stats.beta.ppf(0.95, k + 1, n - k), abs=1e-12)
+    # Point 3 never failed: the rule of three, 1 - 0.05^(1/n) one-sided, 1 - 0.025^(1/n) two-sided.
+    assert t.loc[3, "p_fail_upper"] == pytest.approx(1 - 0.05 ** (1 / n), rel=1e-9)
+    assert t.loc[3, "p_fail_ci_high"] == pytest.approx(1 - 0.025 ** (1 / n), rel=1e-9)
+    # One confirmation in each point's 40 episodes; robot time 30 s + the install (1-4), 10 of each.
+    confirm = np.r_[0.0, 1.0, np.zeros(38)]
+    time = 30.0 + np.repeat(INSTALLS, EPISODES).astype(float)
+    for values, col, lo_col, hi_col in ((confirm, "interventions_per_episode", "interventions_ci_low",
+                                         "interventions_ci_high"),
+                                        (time, "robot_time_mean_s", "robot_time_ci_low_s", "robot_time_ci_high_s")):
+        half = stats.t.ppf(0.975, n - 1) * values.std(ddof=1) / math.sqrt(n)
+        assert np.allclose(t[col], values.mean())
+        assert np.allclose(t[hi_col], values.mean() + half)
+        # Counts are clipped at zero; 1/40 - half is below it.
+        assert np.allclose(t[lo_col], max(values.mean() - half, 0.0) if col.startswith("interventions")
+                           else values.mean() - half)
+    md = (out / "tables/success_by_point.md").read_text(encoding="utf-8")
+    head = md.splitlines()[2]
+    for col in (report_table_module.P_FAIL_COLUMN, report_table_module.INTERVENTIONS_COLUMN,
+                report_table_module.ROBOT_TIME_COLUMN):
+        assert col in head
+    assert f"| 0 [0, {1 - 0.025 ** (1 / n):.2g}] |" in md  # point 3
+    assert f"| 0.5 [{_exact_interval(20, 40)[0]:.2g}, {_exact_interval(20, 40)[1]:.2g}] |" in md  # point 0
+    assert f"| 32.5 [{32.5 - stats.t.ppf(0.975, 39) * time.std(ddof=1) / math.sqrt(40):.1f}, " in md
+    scen = pd.read_csv(out / "tables/success_by_scenario.csv")
+    single = scen[(scen["point"] == 0) & (scen["scenario"] == "single")].iloc[0]
+    # Install 4 (single) holds episodes 30-39 of point 0, which fail below episode 20: none failed.
+    assert (single.failures, single.p_fail) == (0, 0.0)
+    assert single.p_fail_ci_high == pytest.approx(1 - 0.025 ** (1 / 10), rel=1e-9)
+
+
+def test_failure_plot_values_bound_the_points_without_failures():
+    t = pd.DataFrame([failure_probability(k, n) for k, n in ((0, 40), (3, 40), (40, 40), (0, 1000))])
+    v = report_figures.failure_plot_values(t)
+    # No failure: no point (log 0 is off the axis) but the one-sided 95 % bound, about 3/n.
+    assert np.isnan(v.loc[[0, 3], "y"]).all() and np.isnan(v.loc[[0, 3], ["err_low", "err_high"]]).all().all()
+    assert v.loc[0, "bound"] == pytest.approx(1 - 0.05 ** (1 / 40))
+    assert v.loc[3, "bound"] == pytest.approx(1 - 0.05 ** (1 / 1000)) and 2.9e-3 < v.loc[3, "bound"] < 3.1e-3
+    # Failures: the point and its exact interval as distances, no bound.
+    lo, hi = _exact_interval(3, 40)
+    assert v.loc[1, "y"] == pytest.approx(3 / 40)
+    assert (v.loc[1, "err_low"], v.loc[1, "err_high"]) == pytest.approx((3 / 40 - lo, hi - 3 / 40))
+    assert (v.loc[2, "y"], v.loc[2, "err_high"]) == (1.0, 0.0)
+    assert np.isnan(v.loc[[1, 2], "bound"]).all()
+    drawn = np.r_[v["y"].dropna(), v["bound"].dropna(), (v["y"] - v["err_low"]).dropna()]
+    assert (drawn > 0).all()  # everything a log axis is given lies on it
+
+
+def test_mean_interval_of_counts():
+    # All zero: the t interval would have no width; the exact Poisson bound of a zero total.
+    m, lo, hi = mean_interval(np.zeros(50), counts=True)
+    assert (m, lo) == (0.0, 0.0) and hi == pytest.approx(stats.chi2.ppf(0.975, 2) / 2 / 50)
+    assert hi == pytest.approx(-math.log(0.025) / 50)
+    m, lo, hi = mean_interval(np.zeros(50))  # not counts: a plain t interval
+    assert (m, lo, hi) == (0.0, 0.0, 0.0)
+    v = np.array([1.0, 2.0, 3.0, 6.0])
+    half = stats.t.ppf(0.975, 3) * v.std(ddof=1) / 2
+    assert mean_interval(v) == pytest.approx((3.0, 3.0 - half, 3.0 + half))
+    assert mean_interval(v, counts=True)[1] == 0.0  # 3 - half < 0: a count is not negative
+    assert all(math.isnan(x) for x in mean_interval([])) and math.isnan(mean_interval([2.0])[1])
+
+
+def test_factor_figure_draws_failure_on_a_log_axis_beside_the_workload(results, tmp_path):
+    run = load_run(results)
+    points = report_tables(run)["success_by_point"]
+    fig = report_figures._fig_factor(run, points, "vee_groove_width_in", tmp_path / "f.png")
+    assert (tmp_path / "f.png").stat().st_size > 0
+    ax_p, ax_i, ax_t = fig.axes
+    assert ax_p.get_yscale() == "log" and ax_i.get_yscale() == "linear"
+    assert "P(failure)" in ax_p.get_ylabel() and "interventions" in ax_i.get_ylabel()
+    assert "[s]" in ax_t.get_ylabel() and ax_p.get_xlabel() == "vee_groove_width_in [in]"
+    ys = np.concatenate([np.asarray(line.get_ydata(), float) for line in ax_p.get_lines()])
+    ys = ys[np.isfinite(ys)]
+    assert (ys > 0).all()  # no point at 0 on the log axis
+    # Point 3 (groove 0.5, variable) did not fail: its bound is drawn as a hollow downward triangle.
+    bound = 1 - 0.05 ** (1 / 40)
+    marks = [line for line in ax_p.get_lines() if line.get_marker() == "v"]
+    assert len(marks) == 1 and np.allclose(marks[0].get_ydata(), [bound])
+    assert "upper bound" in " ".join(t.get_text() for t in ax_p.get_legend().get_texts())
+    # The workload panels: one confirmation in 40 episodes and 32.5 s at every point.
+    for ax, value in ((ax_i, 1 / 40), (ax_t, 32.5)):
+        series = [c.lines[0].get_ydata() for c in ax.containers]  # the data line of each errorbar
+        assert len(series) == 2 and np.allclose(np.concatenate(series), value)
+
+
+def test_factor_figure_pools_the_other_factors_of_a_large_grid(results, tmp_path, monkeypatch):
+    run = load_run(results)
+    points = report_tables(run)["success_by_point"]
+    monkeypatch.setattr(report_figures, "MAX_SERIES", 1)  # 2 lighting values are now too many series
+    title, series = report_figures._factor_series(run, points, "vee_groove_width_in")
+    assert title == "pooled over the other factors" and len(series) == 1
+    pooled = series[0][1].set_index("vee_groove_width_in")
+    # Groove 0.3: points 0 and 1 (20 + 5 failures of 80); 0.5: points 2 and 3 (2 + 0).
+    assert list(pooled["failures"]) == [25, 2] and list(pooled["episodes"]) == [80, 80]
+    assert (pooled.loc[0.3, "p_fail_ci_low"], pooled.loc[0.3, "p_fail_ci_high"]) == \
+        pytest.approx(_exact_interval(25, 80), abs=1e-12)
+    fig = report_figures._fig_factor(run, points, "vee_groove_width_in", tmp_path / "pooled.png")
+    assert "pooled over the other factors" in fig.get_suptitle()
+
+
+def test_heatmap_colours_failure_on_a_log_scale(results, tmp_path):
+    from matplotlib.colors import LogNorm
+
+    run = load_run(results)
+    points = report_tables(run)["success_by_point"]
+    rows, cols, cells = report_figures.heatmap_cells(run, points, "vee_groove_width_in", "lighting")
+    assert (rows, cols) == ([0.3, 0.5], ["fixed", "variable"])
+    assert [[c["failures"] for c in r] for r in cells] == [[20, 5], [2, 0]]
+    fig = report_figures._fig_heatmap(run, points, "vee_groove_width_in", "lighting", tmp_path / "h.png")
+    ax_p = fig.axes[0]
+    norm = ax_p.images[0].norm
+    assert isinstance(norm, LogNorm)
+    # The colour range runs from the zero-failure cell's bound up to the worst rate, 20/40.
+    assert norm.vmax == pytest.approx(0.5) and norm.vmin == pytest.approx(2 / 40)
+    texts = [t.get_text() for t in ax_p.texts]
+    assert f"0 of 40\n< {1 - 0.05 ** (1 / 40):.2g}" in texts and any(t.startswith("0.5\n[") for t in texts)
+    assert len(ax_p.patches) == 1  # the zero-failure cell is hatched, not coloured
+    time_texts = [t.get_text() for t in fig.axes[2].texts]
+    assert len(time_texts) == 4 and all(t.startswith("32.5\n") for t in time_texts)
+
+
+def test_factor_labels_carry_the_unit_the_name_gives():
+    assert factor_label("camera_mount_sigma") == "camera_mount_sigma [m]"
+    assert factor_label("dot_position_sigma_in") == "dot_position_sigma_in [in]"
+    assert factor_label("search_roll_limit_deg") == "search_roll_limit_deg [deg]"
+    assert factor_label("turn_rate_deg") == "turn_rate_deg [deg/s]"
+    assert factor_label("lighting") == "lighting" and factor_label("lamp_failure_prob") == "lamp_failure_prob"
+
+
+def test_noise_of_a_point_mean_counts_only_the_spread_within_installs(results):
+    df = load_run(results).df
+    noise = report_table_module._noise_variances(df, ["robot_time_mean_s", "success_pct"])
+    # Robot time is 30 s + the install: fixed by the design, no noise at all.
+    assert noise["robot_time_mean_s"] == 0.0
+    expected = []
+    for _, g in df.groupby("point"):
+        s = 100.0 * g["success"].astype(float)
+        expected.append(sum(len(x) * x.var(ddof=1) for _, x in s.groupby(g["install"])) / len(g) ** 2)
+    assert noise["success_pct"] == pytest.approx(float(np.mean(expected)))
+    # One episode per install: the spread within is unknown, the plain var / n stands in.
+    one = df[df["episode"] % EPISODES == 0]
+    plain = np.mean([g["robot_time_s"].var(ddof=1) / len(g) for _, g in one.groupby("point")])
+    assert report_table_module._noise_variances(one, ["robot_time_mean_s"])["robot_time_mean_s"] == \
+        pytest.approx(plain)
 
 
 def test_capture_margins_are_measured_against_each_points_margin(report):

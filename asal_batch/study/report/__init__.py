@@ -4,14 +4,17 @@ A run (``asal-batch run STUDY.toml --out DIR``) leaves its outcome table in DIR;
 :func:`build_report` turns it into ``DIR/report/`` (or ``--out``)::
 
     report.md                 # every table below, the figures linked, how to load the data
-    tables/<name>.csv, .md    # success per point (95 % Wilson intervals), per point and
+    tables/<name>.csv, .md    # success per point (95 % Wilson intervals; P(failure) with
+                              # Clopper-Pearson intervals; workload with intervals), per point and
                               # scenario, per install, failure causes, interventions, robot
                               # time, capture-margin consumption, whole truss, paper
                               # comparison, sensitivity indices (Sobol' indices of a
                               # saltelli sweep), the drawn inputs that drive the outcome
-    figures/<name>.png|svg    # success against each swept factor, heatmaps of two-factor
-                              # grids, capture errors against the capture zones, success
-                              # per scenario, whole truss, sensitivity indices, drivers
+    figures/<name>.png|svg    # P(failure) on a log axis, interventions and robot time
+                              # against each swept factor, heatmaps of two-factor grids
+                              # (log colour scale, workload), capture errors against
+                              # the capture zones, success per scenario, whole truss,
+                              # sensitivity indices, drivers
 
 Rates and intervals come from :mod:`asal_batch.study.summary` (the same numbers
 ``summary.md`` prints), computed per study point; sweep factors and each point's

@@ -37,9 +37,15 @@ _TITLES = {
 
 #: What report.md says above a table.
 _EXPLAIN = {
-    "success_by_point": "Success rate per study point; the figures show it against each swept factor "
-                        "(numeric factors on an axis, categorical as bars) and, for grids, as heatmaps of "
-                        "each pair of factors.",
+    "success_by_point": "Success rate per study point, with P(failure) per episode and its exact 95 % "
+                        "(Clopper-Pearson) interval, and the workload: operator interventions and robot time "
+                        "per episode, means with 95 % intervals (Student t; for a count that is 0 in every "
+                        "episode, the exact Poisson bound). At the rates of the laboratory a success "
+                        "percentage near 100 hides the differences, so the figures show, against each swept "
+                        "factor, P(failure) on a log axis (a point without failures as its one-sided 95 % "
+                        "upper bound, a hollow downward triangle) beside the two workloads; for grids, "
+                        "heatmaps of each pair of factors (P(failure) on a log colour scale, zero-failure "
+                        "cells hatched with their bound, and the workloads).",
     "capture_margins": f"The {CAPTURE_PERCENTILE:g}th percentile of |capture error| (receptacle against the "
                        "finger centre when the fingers closed) per axis, against the point's capture margin "
                        f"(paper §3: X +/-{PAPER_MARGIN_IN['x']:g}, Y +/-{PAPER_MARGIN_IN['y']:g}, "

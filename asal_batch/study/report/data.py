@@ -16,12 +16,14 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from scipy import stats
 
 from asal_batch import constants as C
 from asal_batch.plants.capture_table import axis_half_widths, boundary_table
+from asal_batch.rare_event.result import clopper_pearson
 from asal_batch.study.config import load_study
 from asal_batch.study.store import StoreError, load_results, read_manifest
-from asal_batch.study.summary import SCENARIO_ORDER, wilson_interval
+from asal_batch.study.summary import INTERVENTIONS, SCENARIO_ORDER, wilson_interval
 
 #: Tool axes of the capture errors.
 AXES = ("x", "y", "z")
@@ -29,6 +31,8 @@ AXES = ("x", "y", "z")
 PAPER_MARGIN_IN = {"x": C.CAPTURE_MARGIN_X_IN, "y": C.CAPTURE_MARGIN_Y_IN, "z": C.CAPTURE_MARGIN_Z_IN}
 #: Percentile of |capture error| compared with the capture zone (3 sigma of a normal error).
 CAPTURE_PERCENTILE = 99.7
+#: Confidence of every interval of the report (two-sided; the zero-failure bound is one-sided).
+CONFIDENCE = 0.95
 
 
 @dataclasses.dataclass
@@ -150,6 +154,23 @@ def load_run(results_dir: str | os.PathLike, allow_partial: bool = False) -> Run
                    seed=int(study.seed) if study is not None else 0)
 
 
+#: Unit of an EpisodeConfig field, by the end of its name: the config states lengths
+#: without a suffix in metres (``robot_bias_sigma = 0.25 * IN``), others name their unit.
+_UNIT_SUFFIXES = (("_in", "in"), ("_rate_deg", "deg/s"), ("_deg", "deg"), ("_px", "px"), ("_time", "s"), ("_sigma", "m"), ("_length", "m"))
+
+
+def factor_label(name: str) -> str:
+    """An axis label for a swept factor: its name and, where its name gives it, its unit.
+
+    ``"camera_mount_sigma [m]"``, ``"vee_groove_width_in [in]"``; a factor without
+    a unit (a probability, a category, a scale) keeps its bare name.
+    """
+    for suffix, unit in _UNIT_SUFFIXES:
+        if name.endswith(suffix):
+            return f"{name} [{unit}]"
+    return name
+
+
 def fmt_value(v: Any) -> str:
     """A factor value for a label: floats to 4 significant digits."""
     if isinstance(v, float):
@@ -215,3 +236,87 @@ def pooled_success(g: pd.DataFrame) -> dict:
     lo, hi = wilson_interval(k, n)
     return {"episodes": n, "successes": k, "success_pct": 100.0 * k / n if n else math.nan,
             "ci_low_pct": 100.0 * lo, "ci_high_pct": 100.0 * hi}
+
+
+def failure_probability(failures: int, episodes: int, confidence: float = CONFIDENCE) -> dict:
+    """P(failure) per episode from a count, with its exact (Clopper-Pearson) intervals.
+
+    Clopper-Pearson rather than Wilson because at the few failures of these runs it
+    never under-covers and it is exact at zero failures, where a log axis needs a
+    bound and not a point.
+
+    Args:
+        failures: Failed episodes.
+        episodes: Episodes (0 gives NaN throughout).
+        confidence: Of the two-sided interval, and of the one-sided upper bound.
+
+    Returns:
+        ``failures``, ``p_fail`` (the fraction failed), ``p_fail_ci_low`` and
+        ``p_fail_ci_high`` (the two-sided interval) and ``p_fail_upper`` (the
+        one-sided upper bound, ``1 - (1 - confidence)^(1/n)`` at zero failures: the
+        "rule of three", about 3/n at 95 %).
+    """
+    k, n = int(failures), int(episodes)
+    if n <= 0:
+        return {"failures": k, "p_fail": math.nan, "p_fail_ci_low": math.nan, "p_fail_ci_high": math.nan,
+                "p_fail_upper": math.nan}
+    lo, hi = clopper_pearson(k, n, confidence)
+    # The one-sided bound at level c is the upper end of the two-sided interval at 2c - 1.
+    upper = clopper_pearson(k, n, 2 * confidence - 1)[1]
+    return {"failures": k, "p_fail": k / n, "p_fail_ci_low": lo, "p_fail_ci_high": hi, "p_fail_upper": upper}
+
+
+def mean_interval(values, counts: bool = False, confidence: float = CONFIDENCE) -> tuple[float, float, float]:
+    """The mean of per-episode values and its two-sided Student-t interval.
+
+    Args:
+        values: One value per episode (interventions, robot time).
+        counts: The values are counts (>= 0): the interval is clipped at 0, and when
+            every count is 0 (the t interval would have zero width) its upper end is
+            the exact Poisson bound of a total of zero, ``chi2(1 - alpha/2, 2) / 2 / n``
+            (3.7/n at 95 %), the counterpart of Clopper-Pearson at zero failures.
+        confidence: Of the interval.
+
+    Returns:
+        ``(mean, low, high)``; NaN bounds for fewer than two values (NaN throughout for none).
+    """
+    v = np.asarray(values, float)
+    n = v.size
+    if n == 0:
+        return math.nan, math.nan, math.nan
+    mean = float(v.mean())
+    alpha = 1 - confidence
+    if counts and not np.any(v):
+        return mean, 0.0, float(stats.chi2.ppf(1 - alpha / 2, 2) / 2 / n)
+    if n < 2:
+        return mean, math.nan, math.nan
+    half = float(stats.t.ppf(1 - alpha / 2, n - 1) * v.std(ddof=1) / math.sqrt(n))
+    lo = mean - half
+    return mean, max(lo, 0.0) if counts else lo, mean + half
+
+
+def interventions_per_episode(df: pd.DataFrame) -> pd.Series:
+    """Operator interventions of every kind (confirm, manual id, assist, abort) per episode row."""
+    return sum(df[f"interventions_{k}"].astype(float) for k in INTERVENTIONS)
+
+
+def episode_stats(g: pd.DataFrame) -> dict:
+    """Failure probability and workload of a set of episodes (outcome rows), with intervals.
+
+    Args:
+        g: Outcome rows (of one point, one scenario of a point, or points pooled).
+
+    Returns:
+        ``episodes``, :func:`failure_probability` of the failed episodes,
+        ``interventions_per_episode`` with ``interventions_ci_low`` /
+        ``interventions_ci_high`` and ``robot_time_mean_s`` with
+        ``robot_time_ci_low_s`` / ``robot_time_ci_high_s`` (:func:`mean_interval`,
+        95 %).
+    """
+    n = len(g)
+    row = {"episodes": n, **failure_probability(n - int(g["success"].sum()), n)}
+    m, lo, hi = mean_interval(interventions_per_episode(g), counts=True)
+    row.update(interventions_per_episode=m, interventions_ci_low=lo, interventions_ci_high=hi)
+    m, lo, hi = mean_interval(g["robot_time_s"].astype(float))
+    row.update(robot_time_mean_s=m, robot_time_ci_low_s=lo, robot_time_ci_high_s=hi)
+    return row

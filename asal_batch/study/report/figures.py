@@ -2,8 +2,11 @@
 
 A Figure renders through the Agg canvas without pyplot, so the report changes no
 global matplotlib state and needs no display. :func:`report_figures` lists the
-figures a run gets: success against each swept factor, heatmaps of two-factor
-grids, success per scenario, capture errors against the capture zones, the whole
+figures a run gets: for each swept factor, P(failure) per episode on a log axis
+(exact intervals, bounds where nothing failed) beside the workload (interventions
+and robot time per episode); heatmaps of two-factor grids (P(failure) on a log
+colour scale, and the workload); success per scenario, capture errors against the
+capture zones, the whole
 truss, the sensitivity indices (binned, or SALib's Sobol' indices of a Saltelli
 design) and the drawn inputs that drive the episode outcome.
 """
@@ -26,6 +29,8 @@ from asal_batch.study.report.data import (
     PAPER_MARGIN_IN,
     RunData,
     capture_errors,
+    episode_stats,
+    factor_label,
     fmt_value,
     ordered_scenarios,
     point_label,
@@ -60,8 +65,8 @@ def report_figures(run: RunData, tables: dict[str, pd.DataFrame]) -> list[tuple[
     points = tables["success_by_point"]
     if run.factors and len(points) > 1:
         for f in run.factors:
-            figs.append(("success_by_point", f"success_vs_{f}",
-                         lambda p, f=f: _fig_success_vs_factor(run, points, f, p)))
+            figs.append(("success_by_point", f"failure_workload_vs_{f}",
+                         lambda p, f=f: _fig_factor(run, points, f, p)))
         if run.method == "grid":
             for f1, f2 in list(itertools.combinations(run.factors, 2))[:MAX_HEATMAPS]:
                 figs.append(("success_by_point", f"heatmap_{f1}__{f2}",
@@ -102,83 +107,248 @@ def _factor_order(run: RunData, factor: str, values) -> list:
     return sorted(set(values), key=lambda v: (str(type(v)), v))
 
 
-def _fig_success_vs_factor(run: RunData, points: pd.DataFrame, factor: str, path: Path) -> None:
-    fig = _figure()
-    ax = fig.add_subplot()
+def failure_plot_values(t: pd.DataFrame) -> pd.DataFrame:
+    """What a log axis of P(failure) draws for each row: a point with its interval, or a bound.
+
+    A row without failures has no point on a log axis (log 0 is not on it), and
+    dropping it would hide the best conditions: it is drawn as its one-sided 95 %
+    upper bound instead (``1 - 0.05^(1/n)``, about 3/n), marked as a bound.
+
+    Args:
+        t: Rows with ``failures``, ``p_fail``, ``p_fail_ci_low``, ``p_fail_ci_high``
+            and ``p_fail_upper`` (:func:`~asal_batch.study.report.data.failure_probability`).
+
+    Returns:
+        Per row (same index): ``y`` (P(failure), NaN without failures), ``err_low``
+        and ``err_high`` (the 95 % Clopper-Pearson interval as distances below and
+        above ``y``, NaN without failures) and ``bound`` (the one-sided upper bound
+        where there are no failures, else NaN). Every finite ``y`` and ``bound`` is
+        above 0.
+    """
+    zero = t["failures"].to_numpy(int) == 0
+    p = t["p_fail"].to_numpy(float)
+    y = np.where(zero, np.nan, p)
+    return pd.DataFrame({"y": y, "err_low": y - np.where(zero, np.nan, t["p_fail_ci_low"].to_numpy(float)),
+                         "err_high": np.where(zero, np.nan, t["p_fail_ci_high"].to_numpy(float)) - y,
+                         "bound": np.where(zero, t["p_fail_upper"].to_numpy(float), np.nan)}, index=t.index)
+
+
+#: Workload panels beside P(failure): column, interval columns, axis label.
+_WORKLOAD = (("interventions_per_episode", "interventions_ci_low", "interventions_ci_high",
+              "operator interventions per episode\n(mean, 95 % interval)"),
+             ("robot_time_mean_s", "robot_time_ci_low_s", "robot_time_ci_high_s",
+              "robot time per episode [s]\n(mean, 95 % interval)"))
+_P_FAIL_LABEL = "P(failure) per episode\n(95 % Clopper-Pearson interval)"
+_BOUND_LABEL = "no failure: one-sided 95 % upper bound"
+
+
+def _pooled(run: RunData, points: pd.DataFrame, mask) -> dict:
+    """:func:`episode_stats` of the episodes of the points where ``mask`` holds."""
+    ids = set(points.loc[mask, "point"].astype(int))
+    return episode_stats(run.df[run.df["point"].isin(ids)])
+
+
+def _factor_series(run: RunData, points: pd.DataFrame, factor: str) -> tuple[str, list[tuple[str, pd.DataFrame]]]:
+    """The series of a per-factor figure: ``(subtitle, [(label, rows), ...])``.
+
+    Each rows frame holds ``factor`` and the rates and workload of
+    :func:`episode_stats`: the points themselves (sampled sweeps, or one series
+    per combination of the other grid factors), or the points pooled per level
+    of ``factor`` when a grid has more combinations than :data:`MAX_SERIES`.
+    """
     others = [f for f in run.factors if f != factor]
-    numeric = sens.is_numeric(points[factor])
-    if run.method != "grid" or not others:
-        groups = [("", points)]
-        title = "each point" if run.method != "grid" else ""
-    else:
-        keys = points[others].astype(str).agg(", ".join, axis=1)
-        n_groups = keys.nunique()
-        if n_groups <= MAX_SERIES:
-            groups = [(", ".join(f"{o}={fmt_value(v)}" for o, v in zip(others, g[others].iloc[0])), g)
-                      for _, g in points.groupby(keys, sort=False)]
-            title = "one series per value of the other factors"
-        else:
-            groups = [("pooled over the other factors", points)]
-            title = "pooled over the other factors"
+    if run.method != "grid":
+        return "each point", [("", points)]
+    if not others:
+        return "", [("", points)]
+    keys = points[others].astype(str).agg(", ".join, axis=1)
+    if keys.nunique() <= MAX_SERIES:
+        return "one series per value of the other factors", [
+            (", ".join(f"{o}={fmt_value(v)}" for o, v in zip(others, g[others].iloc[0])), g)
+            for _, g in points.groupby(keys, sort=False)]
     levels = _factor_order(run, factor, points[factor])
-    # Series that coincide (every point at 100 %, say) would hide each other: give
-    # each its own marker and, on a numeric axis, a small sideways shift.
-    span = float(np.ptp(points[factor].astype(float))) if numeric else 0.0
-    if numeric and len(groups) > 1 and span > 0:
+    pooled = pd.DataFrame([{factor: v, **_pooled(run, points, points[factor] == v)} for v in levels])
+    return "pooled over the other factors", [("", pooled)]
+
+
+def _fig_factor(run: RunData, points: pd.DataFrame, factor: str, path: Path):
+    """P(failure) on a log axis, interventions and robot time per episode against one factor."""
+    fig = _figure(13.5, 4.4)
+    ax_p, *ax_w = fig.subplots(1, 3)
+    title, groups = _factor_series(run, points, factor)
+    numeric = sens.is_numeric(points[factor])
+    levels = _factor_order(run, factor, points[factor])
+    sampled = run.method != "grid"
+    # Series that coincide (every point at 0 failures, say) would hide each other:
+    # each gets its own marker and a small sideways shift.
+    span = float(np.ptp(points[factor].astype(float))) if numeric else 1.0
+    if len(groups) > 1 and span > 0:
         title += "; series shifted slightly along x"
+    style = dict(capsize=2 if sampled else 3, markersize=3 if sampled else 5, elinewidth=0.6 if sampled else 1.0,
+                 alpha=0.75 if sampled else 1.0)
+    bounds_drawn = False
+    ends: list[float] = []
     for k, (label, g) in enumerate(groups):
-        shift = (k - (len(groups) - 1) / 2) * 0.012 * span if len(groups) > 1 else 0.0
-        if run.method == "grid" and len(groups) == 1 and others:
-            g = pd.DataFrame([{factor: v, **pooled_success(g[g[factor] == v])} for v in levels])
-        g = g.sort_values(factor, key=(None if numeric else lambda s: s.map({v: i for i, v in enumerate(levels)})))
-        yerr = _errorbars(g["success_pct"], g["ci_low_pct"], g["ci_high_pct"])
-        if numeric:
-            ax.errorbar(g[factor].astype(float) + shift, g["success_pct"], yerr=yerr, capsize=3,
-                        marker="osD^vPX*"[k % 8],
-                        linestyle="-" if run.method == "grid" else "none", label=label or None)
-        else:
-            width = 0.8 / len(groups)
-            x = np.array([levels.index(v) for v in g[factor]]) - 0.4 + width * (k + 0.5)
-            ax.bar(x, g["success_pct"], width=width, yerr=yerr, capsize=3, label=label or None)
-    if not numeric:
-        ax.set_xticks(range(len(levels)), [fmt_value(v) for v in levels])
-    ax.set_xlabel(factor)
-    ax.set_ylabel("success [%] (95 % Wilson interval)")
-    ax.set_ylim(min(0.0, ax.get_ylim()[0]), 105)
-    ax.set_title(f"{run.name}: success vs {factor}" + (f"\n({title})" if title else ""), fontsize=10)
-    if any(label for label, _ in groups):
-        ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
+        shift = (k - (len(groups) - 1) / 2) * (0.012 * span if numeric else 0.6 / len(groups)) \
+            if len(groups) > 1 else 0.0
+        order = g[factor].astype(float).argsort(kind="stable") if numeric else \
+            g[factor].map({v: i for i, v in enumerate(levels)}).argsort(kind="stable")
+        g = g.iloc[np.asarray(order)]
+        x = (g[factor].astype(float).to_numpy() if numeric else
+             np.array([levels.index(v) for v in g[factor]], float)) + shift
+        color, marker = f"C{k % 10}", "osD^<>PX*"[k % 9]
+        line = "-" if not sampled else "none"
+        v = failure_plot_values(g)
+        # NaN (no failure) breaks the line: a line through a bound would read as a measurement.
+        ax_p.errorbar(x, v["y"], yerr=np.vstack([v["err_low"], v["err_high"]]), color=color, marker=marker,
+                      linestyle=line, label=label or None, **style)
+        b = v["bound"].to_numpy(float)
+        has_b = np.isfinite(b)
+        if has_b.any():
+            bounds_drawn = True
+            ax_p.plot(x[has_b], b[has_b], linestyle="none", marker="v", markersize=style["markersize"] + 2,
+                      markerfacecolor="white", color=color, alpha=style["alpha"])
+            for xi, bi in zip(x[has_b], b[has_b]):
+                ax_p.plot([xi, xi], [bi, bi / 4], linestyle=":", color=color, linewidth=0.9, alpha=style["alpha"])
+            ends += list(b[has_b] / 4) + list(b[has_b])
+        ends += list((v["y"] - v["err_low"]).dropna()) + list((v["y"] + v["err_high"]).dropna())
+        for ax, (col, lo, hi, _) in zip(ax_w, _WORKLOAD):
+            m = g[col].to_numpy(float)
+            ax.errorbar(x, m, yerr=np.vstack([m - g[lo].to_numpy(float), g[hi].to_numpy(float) - m]), color=color,
+                        marker=marker, linestyle=line, **style)
+    ax_p.set_yscale("log")
+    pos = [e for e in ends if math.isfinite(e) and e > 0]
+    if pos:
+        ax_p.set_ylim(min(pos) / 2, min(1.6, max(pos) * 2))
+    if bounds_drawn:
+        from matplotlib.lines import Line2D
+
+        handles, labels = ax_p.get_legend_handles_labels()
+        handles.append(Line2D([], [], linestyle=":", marker="v", markerfacecolor="white", color="0.3"))
+        labels.append(_BOUND_LABEL)
+        ax_p.legend(handles, labels, fontsize=7, loc="best")
+    elif any(label for label, _ in groups):
+        ax_p.legend(fontsize=7, loc="best")
+    ax_p.set_ylabel(_P_FAIL_LABEL)
+    for ax, (*_, ylabel) in zip(ax_w, _WORKLOAD):
+        ax.set_ylabel(ylabel)
+    # Counts start at 0 (none is the laboratory's ideal); robot time keeps its own
+    # range, where a factor's seconds would be squashed by the zero.
+    ax_w[0].set_ylim(bottom=0.0)
+    for ax in (ax_p, *ax_w):
+        if not numeric:
+            ax.set_xticks(range(len(levels)), [fmt_value(v) for v in levels])
+        ax.set_xlabel(factor_label(factor))
+        ax.grid(alpha=0.3, which="both" if ax is ax_p else "major")
+    fig.suptitle(f"{run.name}: failure probability and workload vs {factor}" + (f" ({title})" if title else ""),
+                 fontsize=10)
     fig.savefig(path)
+    return fig
 
 
-def _fig_heatmap(run: RunData, points: pd.DataFrame, f1: str, f2: str, path: Path) -> None:
+def _text_color(cmap, norm, value) -> str:
+    """Black or white, whichever reads on the cell colour of ``value``."""
+    r, g, b, _ = cmap(norm(value))
+    return "black" if 0.299 * r + 0.587 * g + 0.114 * b > 0.5 else "white"
+
+
+def heatmap_cells(run: RunData, points: pd.DataFrame, f1: str, f2: str) -> tuple[list, list, list[list[dict]]]:
+    """The cells of a two-factor heatmap: ``(rows, cols, stats)``.
+
+    Args:
+        run: From :func:`~asal_batch.study.report.data.load_run`.
+        points: The report's ``success_by_point`` table.
+        f1: Factor of the rows.
+        f2: Factor of the columns.
+
+    Returns:
+        The levels of ``f1`` and ``f2`` in file order, and per cell the
+        :func:`~asal_batch.study.report.data.episode_stats` of its episodes pooled
+        over the other factors (``None`` for a combination that did not run).
+    """
     rows = _factor_order(run, f1, points[f1])
     cols = _factor_order(run, f2, points[f2])
-    rate = np.full((len(rows), len(cols)), np.nan)
-    text = [["" for _ in cols] for _ in rows]
+    cells = [[None for _ in cols] for _ in rows]
     for i, a in enumerate(rows):
         for j, b in enumerate(cols):
-            g = points[(points[f1] == a) & (points[f2] == b)]
-            if len(g):
-                r = pooled_success(g)
-                rate[i, j] = r["success_pct"]
-                text[i][j] = f"{r['success_pct']:.1f}\n[{r['ci_low_pct']:.0f}, {r['ci_high_pct']:.0f}]"
-    fig = _figure(1.6 + 1.1 * len(cols), 1.4 + 0.7 * len(rows))
-    ax = fig.add_subplot()
-    im = ax.imshow(rate, cmap="RdYlGn", vmin=0, vmax=100, aspect="auto")
+            mask = (points[f1] == a) & (points[f2] == b)
+            if mask.any():
+                cells[i][j] = _pooled(run, points, mask)
+    return rows, cols, cells
+
+
+def _fig_heatmap(run: RunData, points: pd.DataFrame, f1: str, f2: str, path: Path):
+    """Heatmaps of a factor pair: P(failure) on a log colour scale, interventions and robot time."""
+    from matplotlib.colors import LogNorm, Normalize
+
+    rows, cols, cells = heatmap_cells(run, points, f1, f2)
+    fig = _figure(3 * (1.6 + 1.15 * len(cols)), 1.7 + 0.75 * len(rows))
+    axes = fig.subplots(1, 3)
+    stat = lambda key: np.array([[c[key] if c else np.nan for c in r] for r in cells], float)  # noqa: E731
+    p, lo, hi, k, upper = (stat(c) for c in ("p_fail", "p_fail_ci_low", "p_fail_ci_high", "failures", "p_fail_upper"))
+    n = stat("episodes")
+    failed = np.isfinite(p) & (k > 0)
+    # On a log scale a zero has no colour: zero-failure cells are hatched grey and
+    # state their bound instead; the colour range spans the measured rates and the bounds.
+    span = np.r_[p[failed], upper[np.isfinite(upper) & ~failed]]
+    vmin, vmax = (float(span.min()), float(span.max())) if span.size else (1e-4, 1.0)
+    if vmax <= vmin * 1.0001:
+        vmin, vmax = vmin / 3, min(1.0, vmax * 3)
+    norm = LogNorm(vmin=vmin, vmax=vmax)
+    cmap = _cmap("RdYlGn_r")
+    ax = axes[0]
+    im = ax.imshow(np.ma.masked_where(~failed, np.where(failed, p, 1.0)), cmap=cmap, norm=norm, aspect="auto")
     for i in range(len(rows)):
         for j in range(len(cols)):
-            ax.text(j, i, text[i][j], ha="center", va="center", fontsize=7)
-    ax.set_xticks(range(len(cols)), [fmt_value(v) for v in cols])
-    ax.set_yticks(range(len(rows)), [fmt_value(v) for v in rows])
-    ax.set_xlabel(f2)
-    ax.set_ylabel(f1)
+            if not np.isfinite(p[i, j]):
+                continue
+            if failed[i, j]:
+                ax.text(j, i, f"{p[i, j]:.2g}\n[{lo[i, j]:.2g}, {hi[i, j]:.2g}]", ha="center", va="center",
+                        fontsize=7, color=_text_color(cmap, norm, p[i, j]))
+            else:
+                ax.add_patch(_hatched_cell(i, j))
+                ax.text(j, i, f"0 of {int(n[i, j])}\n< {upper[i, j]:.2g}", ha="center", va="center", fontsize=7)
+    fig.colorbar(im, ax=ax, label="P(failure) per episode (log scale)")
+    ax.set_title("P(failure), 95 % Clopper-Pearson\n(hatched: no failure, one-sided 95 % bound)", fontsize=8)
+    for ax, (col, c_lo, c_hi, label) in zip(axes[1:], _WORKLOAD):
+        m, mlo, mhi = stat(col), stat(c_lo), stat(c_hi)
+        finite = m[np.isfinite(m)]
+        w_lo, w_hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+        if w_hi <= w_lo:  # one value everywhere: a range about it, so that the colour bar is readable
+            w_lo, w_hi = (w_lo * 0.9, w_lo * 1.1) if w_lo > 0 else (0.0, 1.0)
+        wnorm = Normalize(vmin=w_lo, vmax=w_hi)
+        wmap = _cmap("viridis")
+        im = ax.imshow(m, cmap=wmap, norm=wnorm, aspect="auto")
+        fmt = ".1f" if col == "robot_time_mean_s" else ".3g"
+        for i in range(len(rows)):
+            for j in range(len(cols)):
+                if np.isfinite(m[i, j]):
+                    ax.text(j, i, f"{m[i, j]:{fmt}}\n[{mlo[i, j]:{fmt}}, {mhi[i, j]:{fmt}}]", ha="center",
+                            va="center", fontsize=7, color=_text_color(wmap, wnorm, m[i, j]))
+        fig.colorbar(im, ax=ax, label=label.split("\n")[0])
+        ax.set_title(label.replace("\n", " "), fontsize=8)
+    for ax in axes:
+        ax.set_xticks(range(len(cols)), [fmt_value(v) for v in cols])
+        ax.set_yticks(range(len(rows)), [fmt_value(v) for v in rows])
+        ax.set_xlabel(factor_label(f2))
+        ax.set_ylabel(factor_label(f1))
     others = [f for f in run.factors if f not in (f1, f2)]
-    ax.set_title(f"{run.name}: success [%] and 95 % interval" + ("\n(pooled over " + ", ".join(others) + ")" if others else ""),
-                 fontsize=9)
-    fig.colorbar(im, ax=ax, label="success [%]")
+    fig.suptitle(f"{run.name}: failure probability and workload per {f1} x {f2}"
+                 + (" (pooled over " + ", ".join(others) + ")" if others else ""), fontsize=10)
     fig.savefig(path)
+    return fig
+
+
+def _cmap(name: str):
+    import matplotlib
+
+    return matplotlib.colormaps[name]
+
+
+def _hatched_cell(i: int, j: int):
+    from matplotlib.patches import Rectangle
+
+    return Rectangle((j - 0.5, i - 0.5), 1, 1, facecolor="0.9", edgecolor="0.6", hatch="//", linewidth=0)
 
 
 def _survival(ax, values, label, **kw) -> None:

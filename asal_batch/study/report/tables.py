@@ -26,6 +26,8 @@ from asal_batch.study.report.data import (
     PAPER_MARGIN_IN,
     RunData,
     capture_errors,
+    episode_stats,
+    interventions_per_episode,
     ordered_scenarios,
     with_factors,
 )
@@ -42,7 +44,7 @@ SENSITIVITY_OUTPUTS = ("success_pct", "limit_state_mean", "interventions_per_epi
 _EPISODE_MEANS = {
     "success_pct": lambda df: 100.0 * df["success"].astype(float),
     "limit_state_mean": lambda df: df[salib.LIMIT_STATE].astype(float),
-    "interventions_per_episode": lambda df: sum(df[f"interventions_{k}"].astype(float) for k in INTERVENTIONS),
+    "interventions_per_episode": interventions_per_episode,
     "robot_time_mean_s": lambda df: df["robot_time_s"].astype(float),
 }
 #: Drawn inputs listed in report.md (the CSV lists all).
@@ -61,9 +63,13 @@ def report_tables(run: RunData) -> dict[str, pd.DataFrame]:
 
     Returns:
         ``success_by_point`` (one row per point: factors, episodes, successes,
-        success % with its 95 % Wilson interval, interventions per episode,
-        robot time, capture margins and the largest and 99.7th-percentile capture
-        errors), ``success_by_scenario`` (per point and scenario, ``all`` included),
+        success % with its 95 % Wilson interval, failures and P(failure) per
+        episode with its 95 % Clopper-Pearson interval and one-sided upper bound,
+        interventions per episode and robot time with their 95 % intervals,
+        capture margins and the largest and 99.7th-percentile capture errors;
+        :func:`~asal_batch.study.report.data.episode_stats`),
+        ``success_by_scenario`` (per point and scenario, ``all`` included, the same
+        rates and intervals),
         ``installs`` (per point and install), ``failures`` (per point, scenario and
         cause: count, share of episodes %, description), ``interventions`` and
         ``robot_time`` (per point and scenario), ``capture_margins`` (per point,
@@ -128,18 +134,36 @@ def report_tables(run: RunData) -> dict[str, pd.DataFrame]:
 def _noise_variances(df: pd.DataFrame, outputs) -> dict[str, float]:
     """Per point-level mean, the variance of its estimate from the episodes alone.
 
-    The variance of the mean of a point's episodes is their variance over their
-    number; averaged over the points it is the sampling noise that every row of a
-    Saltelli design carries (:func:`~asal_batch.study.salib.saltelli_indices`).
+    Every point runs the same installs with the same episodes each, so the
+    installs are strata of the design, not noise: a point's mean varies from one
+    draw of its episodes to the next only by the spread within each install,
+    ``sum_i n_i var_i / n^2``. (The plain ``var / n`` over all the point's episodes
+    also counts the differences between installs, for robot time 25 s against
+    44 s, and put the noise above the whole variance across the points.) Where an
+    install has a single episode its spread is unknown and the point falls back to
+    ``var / n``, which can only overstate the noise. Averaged over the points it is
+    the sampling noise that every row of a Saltelli design carries
+    (:func:`~asal_batch.study.salib.saltelli_indices`).
     """
     out = {}
     for name in outputs:
         if name not in _EPISODE_MEANS:
             continue
-        g = _EPISODE_MEANS[name](df).groupby(df["point"])
-        v = (g.var(ddof=1) / g.count()).dropna()
-        if len(v):
-            out[name] = float(v.mean())
+        values = _EPISODE_MEANS[name](df)
+        per_point = []
+        for _, idx in df.groupby("point").groups.items():
+            v = values.loc[idx]
+            n = len(v)
+            if n < 2:
+                continue
+            strata = v.groupby(df.loc[idx, "install"])
+            sizes = strata.count()
+            if (sizes >= 2).all():
+                per_point.append(float((sizes * strata.var(ddof=1)).sum()) / n ** 2)
+            else:
+                per_point.append(float(v.var(ddof=1)) / n)
+        if per_point:
+            out[name] = float(np.mean(per_point))
     return out
 
 
@@ -156,6 +180,8 @@ def _per_point_rows(run: RunData, errs: pd.DataFrame) -> dict[str, list]:
         t = summary_tables(df[df["point"] == p].reset_index(drop=True))
         o = t["outcomes"]
         row = {"point": p, **o.loc["all"].to_dict()}
+        at_p = df[df["point"] == p]
+        _add_stats(row, at_p)
         if salib.LIMIT_STATE in df.columns:
             row["limit_state_mean"] = float(pd.to_numeric(df.loc[df["point"] == p, salib.LIMIT_STATE]).mean())
         e = errs[errs["point"] == p]
@@ -168,7 +194,9 @@ def _per_point_rows(run: RunData, errs: pd.DataFrame) -> dict[str, list]:
             row[f"p997_err_{a}_over_margin"] = q / m
         out["points"].append(row)
         for s, r in o.iterrows():
-            out["scenarios"].append({"point": p, "scenario": s, **r.to_dict()})
+            srow = {"point": p, "scenario": s, **r.to_dict()}
+            _add_stats(srow, at_p if s == "all" else at_p[at_p["scenario"] == s])
+            out["scenarios"].append(srow)
         ins = t["installs"].reset_index()
         ins.insert(0, "point", p)
         out["installs"].append(ins)
@@ -182,6 +210,16 @@ def _per_point_rows(run: RunData, errs: pd.DataFrame) -> dict[str, list]:
         if "truss" in t:
             out["truss"].append({"point": p, **t["truss"].iloc[0].to_dict()})
     return out
+
+
+def _add_stats(row: dict, g: pd.DataFrame) -> None:
+    """Add to a summary row the failure probability and the workload intervals of its episodes.
+
+    The means themselves are the summary's (:func:`asal_batch.study.summary.summary_tables`),
+    so that the report and ``summary.md`` print the same numbers.
+    """
+    for k, v in episode_stats(g).items():
+        row.setdefault(k, v)
 
 
 def _margin_table(run: RunData, errs: pd.DataFrame) -> pd.DataFrame:
@@ -224,11 +262,11 @@ def table_views(run: RunData, t: dict[str, pd.DataFrame]) -> dict[str, tuple[pd.
     # Factor values span orders of magnitude (metres of sigma, inches of margin).
     pct = {**_PCT, **{name: ".4g" for name in f}}
     p = t["success_by_point"]
-    views["success_by_point"] = (p[["point", *f, "installs", "episodes", "successes", "success_pct", "ci_low_pct",
-                                    "ci_high_pct", "interventions_per_episode", "robot_time_mean_s"]], pct)
+    views["success_by_point"] = (_with_rates(p, ["point", *f, "installs", "episodes", "failures", "success_pct",
+                                                 "ci_low_pct", "ci_high_pct"], workload=True), pct)
     s = t["success_by_scenario"]
-    views["success_by_scenario"] = (s[["point", *f, "scenario", "installs", "episodes", "successes",
-                                       "success_pct", "ci_low_pct", "ci_high_pct"]], pct)
+    views["success_by_scenario"] = (_with_rates(s, ["point", *f, "scenario", "installs", "episodes", "failures",
+                                                    "success_pct", "ci_low_pct", "ci_high_pct"]), pct)
     ins = t["installs"]
     weak = ins[ins["successes"] < ins["episodes"]].sort_values(["success_pct", "episodes"], ascending=[True, False],
                                                             kind="stable").head(N_WEAKEST)
@@ -296,6 +334,39 @@ def table_views(run: RunData, t: dict[str, pd.DataFrame]) -> dict[str, tuple[pd.
             "rbd_fast_S1 ± 95 %": _pm(shown["rbd_fast_S1"], shown["rbd_fast_S1_conf"]),
             "pawn_median": shown["pawn_median"]}), {"pawn_median": 3})
     return views
+
+
+#: Markdown column of P(failure) with its interval.
+P_FAIL_COLUMN = "P(failure) [95 % CP]"
+#: Markdown columns of the workload with their intervals.
+INTERVENTIONS_COLUMN = "interventions / episode [95 %]"
+ROBOT_TIME_COLUMN = "robot time / episode [s] [95 %]"
+
+
+def _with_rates(t: pd.DataFrame, columns: list[str], workload: bool = False) -> pd.DataFrame:
+    """``t[columns]`` with P(failure) and, if asked, the workload, each as ``value [low, high]`` text.
+
+    Failure probabilities of a few in 10,000 vanish at a percentage's digits, so
+    they get significant digits; a point without failures reads ``0 [0, hi]``, hi
+    being the exact two-sided bound.
+    """
+    v = t[columns].copy()
+    v[P_FAIL_COLUMN] = [f"{_sig(p)} [{_sig(lo)}, {_sig(hi)}]" for p, lo, hi in
+                        zip(t["p_fail"], t["p_fail_ci_low"], t["p_fail_ci_high"])]
+    if workload:
+        v[INTERVENTIONS_COLUMN] = [f"{m:.3g} [{lo:.3g}, {hi:.3g}]" for m, lo, hi in
+                                   zip(t["interventions_per_episode"], t["interventions_ci_low"],
+                                       t["interventions_ci_high"])]
+        v[ROBOT_TIME_COLUMN] = [f"{m:.1f} [{lo:.1f}, {hi:.1f}]" for m, lo, hi in
+                                zip(t["robot_time_mean_s"], t["robot_time_ci_low_s"], t["robot_time_ci_high_s"])]
+    return v
+
+
+def _sig(x: float) -> str:
+    """A probability to two significant digits (``"0"`` for exactly 0, ``"n/a"`` for NaN)."""
+    if not math.isfinite(x):
+        return "n/a"
+    return "0" if x == 0 else f"{x:.2g}"
 
 
 def _pm(value, conf) -> list[str]:
