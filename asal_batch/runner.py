@@ -22,6 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pandas as pd
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as PS
 
 from asal_batch import constants as C
 from asal_batch.compile_cache import enable_compile_cache
@@ -37,16 +39,98 @@ from asal_batch.sensing import NoiseModelParams
 IN = C.INCH
 
 
+#: Name of the device-mesh axis that a batch's episodes are split along.
+BATCH_AXIS = "episodes"
+
+
+@functools.lru_cache(maxsize=1)
+def batch_mesh() -> Mesh:
+    """All local JAX devices on one mesh axis (:data:`BATCH_AXIS`), fixed per process.
+
+    On a CPU these are the host devices :mod:`asal_batch` asks XLA for (one per core
+    it may use, unless ``XLA_FLAGS`` says otherwise); on a GPU machine, its GPUs.
+    """
+    return Mesh(np.array(jax.local_devices()), (BATCH_AXIS,))
+
+
+def device_count() -> int:
+    """Devices a batch is split across (the size of :func:`batch_mesh`)."""
+    return int(batch_mesh().size)
+
+
+def device_batch(n: int) -> int:
+    """``n`` rounded up to a multiple of :func:`device_count` (every device runs as many episodes)."""
+    d = device_count()
+    return d * -(-n // d)
+
+
+def to_devices(tree):
+    """Put a batched pytree (host arrays, leading batch axis) on the devices, split along
+    the batch axis as the batch functions take it (so that they copy nothing on entry).
+    A batch the device count does not divide goes to the default device."""
+    leaves = jax.tree.leaves(tree)
+    if leaves and np.shape(leaves[0])[0] % device_count() == 0:
+        return jax.device_put(tree, NamedSharding(batch_mesh(), PS(BATCH_AXIS)))
+    return jax.tree.map(jnp.asarray, tree)
+
+
+class ShardedBatchFunction:
+    """A batch function jitted once per shape and split across :func:`batch_mesh`.
+
+    ``fn(*replicated, *batched)`` is written for a whole batch (vmapped inside);
+    under :func:`jax.shard_map` every device runs it on its own slice of the
+    batched arguments' leading axis, and the replicated ones (install table,
+    configuration, camera-model parameters, scalars) go to every device whole.
+    Episodes never interact, so nothing is communicated, and an episode's result
+    does not depend on the device it ran on. A batch that the device count does
+    not divide is padded (its last episode repeated) and the padding dropped from
+    the result; the runner pads its batches beforehand, so this fallback is for
+    direct callers.
+    """
+
+    def __init__(self, fn, n_replicated: int):
+        """Args:
+            fn: ``fn(*replicated, *batched)`` -> batched pytree.
+            n_replicated: How many leading arguments are replicated.
+        """
+        self.n_replicated = n_replicated
+        mesh = batch_mesh()
+
+        def split(*args):
+            specs = (PS(),) * n_replicated + (PS(BATCH_AXIS),) * (len(args) - n_replicated)
+            # check_vma off: the per-device program has no collectives to check, and the
+            # MJX solver's while loops mix replicated and per-device carries.
+            return jax.shard_map(fn, mesh=mesh, in_specs=specs, out_specs=PS(BATCH_AXIS),
+                                 check_vma=False)(*args)
+
+        self._jit = jax.jit(split)
+
+    def __call__(self, *args):
+        """Run on a batch; see the class docstring."""
+        rep, bat = args[:self.n_replicated], args[self.n_replicated:]
+        n = int(np.shape(jax.tree.leaves(bat)[0])[0])
+        size = device_batch(n)
+        if size != n:
+            bat = _pad(bat, size)
+        out = self._jit(*rep, *bat)
+        return out if size == n else jax.tree.map(lambda x: x[:n], out)
+
+    def _cache_size(self) -> int:
+        """Compiled shapes so far (``jax.jit``'s count)."""
+        return self._jit._cache_size()
+
+
 @functools.lru_cache(maxsize=1)
 def batch_functions() -> dict:
     """The jitted batch functions, compiled once per process and batch shape.
 
     Configuration and camera-model parameters are traced arguments, so every
-    study point of a batch shape shares one compile.
+    study point of a batch shape shares one compile. Each batch is split across
+    all local devices (:class:`ShardedBatchFunction`).
 
     Returns:
-        ``{"sample": ..., "approach": ..., "grasp_mjx": ...}``, jitted callables
-        (their ``_cache_size()`` counts the compiles).
+        ``{"sample": ..., "approach": ..., "grasp_mjx": ...}``, callables whose
+        ``_cache_size()`` counts the compiles.
     """
     # Before the first compile: a later process with the same shapes loads them from disk.
     enable_compile_cache()
@@ -58,11 +142,11 @@ def batch_functions() -> dict:
         return jax.vmap(one)(params)
 
     return {
-        "sample": jax.jit(lambda table, knobs, seed, point, inst, eps:
-                          sample_batch(knobs, table, seed, point, inst, eps)),
-        "approach": jax.jit(approach_batch),
-        "grasp_mjx": jax.jit(lambda table, knobs, params, ap, fields:
-                             G.run_grasp_mjx(knobs, table, params, ap, fields)),
+        "sample": ShardedBatchFunction(lambda table, knobs, seed, point, inst, eps:
+                                       sample_batch(knobs, table, seed, point, inst, eps), 4),
+        "approach": ShardedBatchFunction(approach_batch, 3),
+        "grasp_mjx": ShardedBatchFunction(lambda table, knobs, params, ap, fields:
+                                          G.run_grasp_mjx(knobs, table, params, ap, fields), 2),
     }
 
 
@@ -70,12 +154,15 @@ class Sensor(Protocol):
     """A camera sensor: what the controller sees during a batch's approach and search.
 
     Attributes:
-        retries_subset: An operator retry re-runs only the aborted episodes (True:
-            a sensor whose cost grows with the episodes it runs) or the whole
-            batch (False: a jitted batch keeps its one compile).
+        retries_subset: An operator retry re-runs only the aborted episodes (True)
+            or the whole batch (False).
         grasp_batch: The grasp batch after this sensor's approach is padded to a
             multiple of this size (one grasp compile for every batch and retry
             subset); None: the batch goes to the grasp as it is.
+
+    A sensor may also have ``retry_batch`` (int): its retry subsets are padded to
+    :func:`retry_shape` of it before the approach, so that a jitted sensor
+    compiles a few retry shapes rather than one per subset size.
     """
 
     retries_subset: bool
@@ -99,11 +186,47 @@ class Sensor(Protocol):
         ...
 
 
+#: Smallest shape of an operator retry batch of a jitted sensor. An operator retry
+#: (paper §6) re-runs only the episodes that need it, padded to this many: at the
+#: paper baseline about 1 episode in 700 is retried, so a 1024-episode batch has one
+#: or two and 32 holds them all. choice: 32, a multiple of any host device count up
+#: to 32 and small beside the batch (about 3 % of its time at 1024); the padding
+#: repeats the last retried episode.
+RETRY_BATCH = 32
+
+
+def retry_shape(n: int, batch: int, base: int = RETRY_BATCH) -> int:
+    """Padded size of a retry of ``n`` episodes out of a batch of ``batch``.
+
+    The smallest ``base * 2**k`` that holds ``n``, or the batch's own size when that
+    is no bigger: doubling keeps the number of compiled retry shapes logarithmic in
+    the batch size (32, 64, 128, ... for a study whose episodes abort often), and a
+    retry of most of a batch reuses the batch's own compile.
+
+    Args:
+        n: Episodes to retry (>= 1).
+        batch: Episodes of the batch they come from.
+        base: The smallest retry shape.
+
+    Returns:
+        The padded retry size, at least ``n``.
+    """
+    size = base
+    while size < n:
+        size *= 2
+    return batch if size >= batch else size
+
+
 class NoiseSensor:
     """The statistical camera model (:mod:`asal_batch.sensing`), jitted over the whole batch."""
 
-    retries_subset = False
+    #: Retries run only the retried episodes, padded (``retry_batch``) to a few fixed shapes.
+    retries_subset = True
     grasp_batch = None
+    #: A retry subset is padded before the approach with :func:`retry_shape` of this
+    #: base (a jitted sensor compiles once per shape; a sensor without the attribute
+    #: gets its subset unpadded).
+    retry_batch = RETRY_BATCH
 
     def approach(self, runner: Runner, cfg: EpisodeConfig, params: EpisodeParams, seed: int, point: int,
                  attempt: int = 0) -> P.ApproachState:
@@ -131,7 +254,8 @@ class Runner:
         """
         self.plan = plan
         self.table_np = build_install_table(plan)
-        self.table = jax.tree.map(jnp.asarray, self.table_np)
+        # On every device once, rather than copied to them by every batch call.
+        self.table = jax.device_put(self.table_np, NamedSharding(batch_mesh(), PS()))
         self.noise_params = noise_params or NoiseModelParams()
 
     def sample(self, cfg: EpisodeConfig, installs: np.ndarray, episodes: np.ndarray, seed: int,
@@ -175,8 +299,11 @@ class Runner:
         knobs = cfg.knobs()
         installs = np.asarray(installs, np.int32)
         episodes = np.asarray(episodes, np.int32)
+        n = len(installs)
+        # Every device runs as many episodes: pad once here, drop the padding at the end.
+        installs, episodes = _pad((installs, episodes), device_batch(n))
         params = fns["sample"](self.table, knobs, seed, point, installs, episodes)
-        return self._run_sampled(cfg, params, seed, point, backend, sensor)
+        return self._run_sampled(cfg, params, seed, point, backend, sensor, n)
 
     def run_latent_batch(self, cfg: EpisodeConfig, installs: np.ndarray, episodes: np.ndarray, u: np.ndarray,
                          seed: int, point: int = 0, backend: str = "mjx", sensor: Sensor | None = None,
@@ -224,39 +351,49 @@ class Runner:
                              f"and {len(episodes)} episodes")
         fns = latent_batch_functions()
         keys = fns["keys"](seed, point, episodes) if keys is None else jnp.asarray(keys)
+        n = len(installs)
+        installs, episodes, u, keys = _pad((installs, episodes, u, keys), device_batch(n))
         params = fns["sample"](self.table, cfg.knobs(), u, keys, installs, episodes)
-        return self._run_sampled(cfg, params, seed, point, backend, sensor)
+        return self._run_sampled(cfg, params, seed, point, backend, sensor, n)
 
     def _run_sampled(self, cfg: EpisodeConfig, params: EpisodeParams, seed: int, point: int, backend: str,
-                     sensor: Sensor) -> pd.DataFrame:
+                     sensor: Sensor, n_episodes: int | None = None) -> pd.DataFrame:
         """Approach, grasp and operator retries of already sampled episodes (the part of
-        :meth:`run_batch` after its sampling, for :meth:`run_latent_batch`)."""
+        :meth:`run_batch` after its sampling, for :meth:`run_latent_batch`); rows past
+        ``n_episodes`` are padding (dropped)."""
         fns = batch_functions()
         knobs = cfg.knobs()
         installs = np.asarray(params.install, np.int32)
+        n_episodes = len(installs) if n_episodes is None else n_episodes
         fields = bm.episode_fields(self.table_np, installs, np.asarray(params.groove_offset),
                                    np.asarray(params.ee_roll_stiffness))
-        jfields = {k: jnp.asarray(v) for k, v in fields.items()}
+        jfields = to_devices(fields)
+
+        retry_base = getattr(sensor, "retry_batch", None)
 
         def attempt(p, k=0, sel=None):
             f, jf = fields, jfields
             if sel is not None:
                 p = jax.tree.map(lambda x: x[sel], p)
                 f = {key: v[sel] for key, v in fields.items()}
-                jf = {key: jnp.asarray(v) for key, v in f.items()}
             n = int(np.asarray(p.install).shape[0])
+            if sel is not None:
+                if retry_base is not None:
+                    size = device_batch(retry_shape(n, len(installs), retry_base))
+                    p, f = _pad(p, size), _pad(f, size)
+                jf = to_devices(f)
             a = sensor.approach(self, cfg, p, seed, point, k)
             if sensor.grasp_batch is not None:
-                size = sensor.grasp_batch * -(-n // sensor.grasp_batch)
+                size = device_batch(sensor.grasp_batch * -(-n // sensor.grasp_batch))
                 p, a, f = (_pad(x, size) for x in (p, a, f))
-                jf = {key: jnp.asarray(v) for key, v in f.items()}
+                jf = to_devices(f)
             if backend == "mjx":
                 g = fns["grasp_mjx"](self.table, knobs, p, a, jf)
             else:
                 g = G.run_grasp_native(knobs, self.table, p, a, f, geometry=cfg.capture_geometry())
             return outcome_frame(self.table_np, p, a, g, seed, point).iloc[:n].reset_index(drop=True)
 
-        df = attempt(params)
+        df = attempt(params).iloc[:n_episodes].copy()
         df["attempts"] = 1
         # The operator retry of run_batch (paper §6), unchanged: fresh sensor noise and
         # fresh operator decisions from the episode key (not from u).
@@ -273,7 +410,7 @@ class Runner:
             if sel is not None:
                 df2.index = df.index[sel]
             else:
-                df2 = df2[again]
+                df2 = df2.iloc[:n_episodes][again]
             _carry_over(df2, df.loc[again], cfg.vap_return_time)
             for c in df.columns:
                 df.loc[again, c] = df2[c].values
