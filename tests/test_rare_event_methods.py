@@ -5,6 +5,7 @@ give the seed, the tolerance, and how often the tolerance held over many seeds
 when it was chosen, so a pass is not a lucky seed.
 """
 
+import importlib
 import math
 
 import numpy as np
@@ -71,7 +72,7 @@ def test_linear_1e6_within_factor_1_5_under_20000_evaluations(rare_runs, method)
     """d = 20, p = Phi(-beta) = 1e-6 exactly, seed 0: the estimate lies within a factor
     1.5 of p (0.667e-6 .. 1.5e-6), with at most 20,000 calls of g, and its 95 %
     interval covers p. Over 200 seeds the factor held in 91.5 % (subset, n_per_level
-    3000, 16,500-19,200 evaluations) and 100 % (cross-entropy, 4,000-5,000)."""
+    3000, 16,500-19,200 evaluations) and 99.5 % (cross-entropy, 4,000-5,000)."""
     r = rare_runs[method]
     print(f"\n{r.summary()}")
     assert r.method == method and r.reached
@@ -87,7 +88,7 @@ def test_intervals_cover_the_true_probability_over_seeds():
     """p = 1e-6, default options, seeds 0-19: the 95 % interval covers p in at least
     14 of 20 (subset) and 17 of 20 (cross-entropy) seeds; the mean estimate is within
     25 % (subset) and 10 % (cross-entropy) of p, which catches a bias. Measured over
-    200 seeds: coverage 86 % and 94.5 %; the subset CoV formula ignores the
+    200 seeds: coverage 86 % and 93.5 %; the subset CoV formula ignores the
     correlation between levels and understates the spread (0.35 against 0.44)."""
     g = linear(BETA)
     for method, run, min_cover, bias in [(subset_simulation, "subset", 14, 0.25),
@@ -130,7 +131,7 @@ def test_frequent_failures_return_plain_monte_carlo(method):
 def test_parabolic_limit_state(method, kwargs):
     """Parabolic g = 3.885 - u_1 - 0.1 u_2^2 in d = 10, p = 1.0e-4 by quadrature, seed 0:
     the estimate is within a factor 1.5 and the 95 % interval covers p. Over 100
-    seeds: factor held in 87 % (subset, n_per_level 2000) and 93 % (cross-entropy)."""
+    seeds: factor held in 87 % (subset, n_per_level 2000) and 95 % (cross-entropy)."""
     assert P_PARABOLA == pytest.approx(1e-4, rel=0.01)
     r = method(parabola, D_PARABOLA, seed=0, **kwargs)
     assert P_PARABOLA / FACTOR < r.p_fail < P_PARABOLA * FACTOR
@@ -310,3 +311,41 @@ def test_lockstep_stops_every_estimate_when_one_fails():
     tasks = [lambda g: subset_simulation(g, D, n_per_level=200, seed=0)] * 2
     with pytest.raises(FloatingPointError, match="blew up"):
         run_lockstep(tasks, evaluate_many)
+
+
+def test_cross_entropy_keeps_its_estimate_in_the_simulators_dimension():
+    """d = 296 (the simulator's latent vector), three coordinates matter, p = 3e-2,
+    300 samples a level as the studies use, seeds 0-9: every estimate within a factor
+    1.5. The screen of unresolved coordinates does it: with every fitted mean kept,
+    the elites' sampling noise shifted all 296 coordinates and 19 of 20 seeds
+    estimated below 1e-3 of p (the simulator cross-check saw 1e-90 to 3e-8 against
+    brute-force rates of 1.6-5 %). At p = 1e-4 the screen held the factor in 14 of 20
+    seeds (unscreened: 0)."""
+    d, p = 296, 3e-2
+    a = np.zeros(d)
+    a[:3] = [0.8, -0.5, 0.3]
+    g = linear(float(stats.norm.isf(p)), a / np.linalg.norm(a))
+    for seed in range(10):
+        r = cross_entropy(g, d, n_per_level=300, n_final=1000, max_levels=5, seed=seed)
+        assert p / FACTOR < r.p_fail < p * FACTOR, (seed, r.p_fail)
+
+
+def test_cross_entropy_flags_an_estimate_its_weights_do_not_carry(monkeypatch):
+    """The unscreened mean shift in d = 296 (every fitted coordinate kept) puts the
+    final density off the failure region: seed 0 estimates p = 3e-2 below 1e-3 of p,
+    and the result says it is not reliable (its failure terms' effective sample size
+    is below 10), where the screened fit of the default is reliable and right."""
+    # The module, not the function the package exports under the same name.
+    ce = importlib.import_module("asal_batch.rare_event.cross_entropy")
+
+    d, p = 296, 3e-2
+    a = np.zeros(d)
+    a[:3] = [0.8, -0.5, 0.3]
+    g = linear(float(stats.norm.isf(p)), a / np.linalg.norm(a))
+    good = cross_entropy(g, d, n_per_level=300, n_final=1000, max_levels=5, seed=0)
+    assert good.reliable and not any("not reliable" in n for n in good.notes)
+    monkeypatch.setattr(ce, "SHIFT_FALSE_PASSES", 1e9)  # z = 0: every coordinate kept
+    bad = cross_entropy(g, d, n_per_level=300, n_final=1000, max_levels=5, seed=0)
+    assert bad.p_fail < 1e-3 * p and not bad.reliable
+    assert any("effective sample size" in n for n in bad.notes), bad.notes
+    assert ce.effective_samples(np.zeros(4), np.array([True, True, False, False])) == pytest.approx(2.0)

@@ -25,6 +25,22 @@ al. 2019, §5). A full covariance is not offered for that reason: on the
 parabolic limit state of the tests (d = 10, p = 1e-4) its fit collapsed to an
 elite effective sample size of ~2 and underestimated p tenfold.
 
+Shift only what the elites resolve. In the simulator's 296 latent dimensions a
+weighted mean of a few dozen elites moves every coordinate by its sampling noise,
+about ``1/sqrt(ESS)`` each: a shift of squared length ``d / ESS`` that carries no
+information yet multiplies every likelihood ratio by about ``exp(-d / (2 ESS))``,
+and one level whose weights collapse onto a single sample puts the mean on that
+sample (``|mu|^2 ~ d``), after which the final run's weights are ``~exp(-d/2)``.
+Seen: at a 0.25 in vee groove, five installs whose brute-force failure rates
+were 1.6-5 %, the unscreened mean shift estimated 1e-90 to 3e-8. So a
+coordinate keeps its fitted mean (and, with ``"diagonal"``, its variance) only
+where the mean stands :func:`shift_z` of its standard errors from the prior's 0
+(``se_j^2 = sum_i w_i^2 (u_ij - mu_j)^2``, normalised weights); the others stay at
+the prior, ``N(0, 1)``. This is a sparse version of the dimension reduction that
+Au & Beck 2003 ("Important sampling in high dimensions", Struct. Saf.
+25:139-163) and Geyer et al. 2019 recommend: an IS density that differs from
+the prior in a few coordinates only.
+
 A single Gaussian covers ONE failure region. With several of comparable weight
 (a series system) it finds one and misses the others, or, if they are placed
 symmetrically, the weighted mean stays between them and the threshold stalls
@@ -38,6 +54,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy import stats
 
 from asal_batch.rare_event.monte_carlo import monte_carlo_result
 from asal_batch.rare_event.result import (
@@ -73,6 +90,13 @@ MIN_VARIANCE = 1e-6
 # remaining levels' episodes.
 STALL_LEVELS = 3
 MAX_RHO = 0.5
+# Choice: an importance-sampling estimate whose failure terms W 1[g < 0] have an
+# effective sample size below this rests on a handful of samples: flagged unreliable.
+MIN_EFFECTIVE_FAILURES = 10.0
+# Choice: a coordinate's fitted mean is kept when it lies z standard errors from the
+# prior's 0, z the two-sided 1 - 1/d normal quantile (Bonferroni): of d coordinates
+# that carry only noise, one is shifted on average (z = 1.96 at d = 20, 2.93 at 296).
+SHIFT_FALSE_PASSES = 1.0
 
 
 def cross_entropy(g: LimitState, d: int, *, rho: float = DEFAULT_RHO,
@@ -88,7 +112,9 @@ def cross_entropy(g: LimitState, d: int, *, rho: float = DEFAULT_RHO,
 
     The final run's CoV is the sample standard deviation of ``W 1[g < 0]`` over
     ``sqrt(n_final) p``; the interval is lognormal with that CoV
-    (:func:`~asal_batch.rare_event.result.lognormal_interval`). The adaptive
+    (:func:`~asal_batch.rare_event.result.lognormal_interval`). An estimate whose
+    weighted failure terms have an effective sample size below
+    :data:`MIN_EFFECTIVE_FAILURES` is returned with ``reliable=False`` and a note. The adaptive
     levels are not counted into the estimate (they only choose ``h``), but their
     evaluations are counted in ``evaluations``.
 
@@ -157,9 +183,11 @@ def cross_entropy(g: LimitState, d: int, *, rho: float = DEFAULT_RHO,
             note = (f"{why} at threshold {threshold:.4g} > 0: p_fail is an estimate of "
                     "P(g <= threshold), an upper bound of the failure probability")
             low, high = lognormal_interval(p_level, cov_level, confidence)
+            notes, reliable = _weight_check([note], log_w, inside)
             return make_result("cross_entropy", p_level, cov_level, (0.0, high), evaluations, levels,
                                failure_set(evaluated_u, evaluated_g, d), None, reached=False,
-                               confidence=confidence, d=d, seed=seed, options=options, notes=[note])
+                               confidence=confidence, d=d, seed=seed, options=options, notes=notes,
+                               reliable=reliable)
         mean, chol, ess = _refit(u[inside], log_w[inside], covariance)
         info["elite_ess"] = ess
         levels.append(LevelRecord(threshold, gv, n, p_level, info))
@@ -179,13 +207,14 @@ def cross_entropy(g: LimitState, d: int, *, rho: float = DEFAULT_RHO,
         "mean": mean.copy(), "std": np.sqrt(np.einsum("ij,ij->i", chol, chol)),
         "failures": int(fails.sum())}))
     notes = [] if fails.any() else ["the final run found no failure: p_fail = 0 is not an estimate"]
+    notes, reliable = _weight_check(notes, log_w, fails)
     mean_failure = None
     if fails.any():
         w = np.exp(log_w[fails] - log_w[fails].max())
         mean_failure = (w[:, None] * u[fails]).sum(axis=0) / w.sum()
     return make_result("cross_entropy", p, cov, lognormal_interval(p, cov, confidence), evaluations,
                        levels, failure_set(evaluated_u, evaluated_g, d), mean_failure, reached=True,
-                       confidence=confidence, d=d, seed=seed, options=options, notes=notes)
+                       confidence=confidence, d=d, seed=seed, options=options, notes=notes, reliable=reliable)
 
 
 def _check_options(d, rho, n_per_level, n_final, max_levels, batch_size, confidence,
@@ -218,6 +247,25 @@ def _log_ratio(u, mean, chol):
             + np.log(np.diag(chol)).sum())
 
 
+def effective_samples(log_w, indicator) -> float:
+    """Effective sample size ``(sum t)^2 / sum t^2`` of the terms ``t = W 1[indicator]``."""
+    if not np.any(indicator):
+        return 0.0
+    lw = np.asarray(log_w)[np.asarray(indicator, bool)]
+    t = np.exp(lw - lw.max())
+    return float(t.sum() ** 2 / (t @ t))
+
+
+def _weight_check(notes: list[str], log_w, indicator) -> tuple[list[str], bool]:
+    """Flag an estimate whose weighted terms rest on fewer than MIN_EFFECTIVE_FAILURES samples."""
+    ess = effective_samples(log_w, indicator)
+    if ess >= MIN_EFFECTIVE_FAILURES:
+        return notes, True
+    return notes + [f"not reliable: the estimate's weighted terms have an effective sample size of {ess:.1f} "
+                    f"(< {MIN_EFFECTIVE_FAILURES:g}), so a few samples carry it; the Gaussian density did not "
+                    "settle on the failure region (in high dimension use method = \"subset\")"], False
+
+
 def _is_estimate(log_w, indicator):
     """Importance-sampling estimate of ``P`` and its CoV from log weights and an indicator."""
     terms = np.where(indicator, np.exp(np.minimum(log_w, 700.0)), 0.0)
@@ -225,6 +273,13 @@ def _is_estimate(log_w, indicator):
     if p <= 0:
         return 0.0, math.inf
     return p, float(terms.std(ddof=1) / (math.sqrt(terms.size) * p))
+
+
+def shift_z(d: int) -> float:
+    """Standard errors a fitted mean must stand from 0 to be kept, in ``d`` dimensions
+    (the two-sided normal quantile passing :data:`SHIFT_FALSE_PASSES` of ``d`` noise
+    coordinates on average)."""
+    return float(stats.norm.isf(0.5 * min(SHIFT_FALSE_PASSES / d, 1.0)))
 
 
 def _refit(u, log_w, covariance):
@@ -240,7 +295,11 @@ def _refit(u, log_w, covariance):
     ess = float(1.0 / (w @ w))
     mean = w @ u
     d = u.shape[1]
+    # Coordinates the elites do not resolve stay at the prior (see the module notes).
+    se = np.sqrt((w * w) @ (u - mean) ** 2)
+    keep = np.abs(mean) > shift_z(d) * se
+    mean = np.where(keep, mean, 0.0)
     if covariance == "mean":
         return mean, np.eye(d), ess
-    var = np.maximum(w @ (u - mean) ** 2, MIN_VARIANCE)
+    var = np.where(keep, np.maximum(w @ (u - mean) ** 2, MIN_VARIANCE), 1.0)
     return mean, np.diag(np.sqrt(var)), ess

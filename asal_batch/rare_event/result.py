@@ -96,6 +96,9 @@ class RareEventResult:
         seed: The seed the estimate was drawn with.
         options: The options it ran with.
         notes: Plain-language remarks (a shortcut taken, a bound returned).
+        reliable: False where the method itself says the estimate cannot be
+            trusted (importance weights that rest on a few samples); ``notes``
+            says why.
     """
 
     p_fail: float
@@ -115,6 +118,7 @@ class RareEventResult:
     seed: int | None = None
     options: dict = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    reliable: bool = True
 
     @property
     def beta(self) -> float:
@@ -268,7 +272,7 @@ def failure_set(us: list[np.ndarray], gs: list[np.ndarray], d: int) -> tuple[np.
 def make_result(method: str, p: float, cov: float, interval: tuple[float, float], evaluations: int,
                 levels: list[LevelRecord], failures: tuple[np.ndarray, np.ndarray],
                 mean_failure: np.ndarray | None, *, reached: bool, confidence: float, d: int,
-                seed, options: dict, notes: list[str]) -> RareEventResult:
+                seed, options: dict, notes: list[str], reliable: bool = True) -> RareEventResult:
     """Assemble a :class:`RareEventResult` (the most likely failure is row 0 of the failures)."""
     failures_u, failures_g = failures
     return RareEventResult(
@@ -277,4 +281,4 @@ def make_result(method: str, p: float, cov: float, interval: tuple[float, float]
         failures_u=failures_u, failures_g=failures_g,
         most_likely_failure=failures_u[0].copy() if len(failures_u) else None,
         mean_failure=mean_failure, reached=reached, confidence=confidence, d=int(d),
-        seed=seed, options=dict(options), notes=list(notes))
+        seed=seed, options=dict(options), notes=list(notes), reliable=bool(reliable))

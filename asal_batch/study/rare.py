@@ -70,6 +70,8 @@ __all__ = ["EPISODE_BASE", "KEYS", "METHODS", "N_DRIVERS", "EpisodeLimitState", 
 #: Episode indices of rare-event evaluations start here (their keys draw the sensor
 #: noise); choice: 2^24, past any plain study's episodes (at most 10^6 a point).
 EPISODE_BASE = 1 << 24
+#: Widest failure-probability figure [in]; choice: a page width at 120 dpi.
+MAX_FIGURE_WIDTH_IN = 16.0
 #: Leading latent coordinates reported per install (``rare_drivers.csv``). choice.
 N_DRIVERS = 8
 
@@ -151,14 +153,16 @@ class _PointBatches:
 
 
 def default_shapes(spec: RareEvent, installs: int, batch_size: int) -> tuple[int, ...]:
-    """The padded batch sizes of a point's calls: one Markov step of one install's chains,
-    one level of one install, and the step of all ``installs`` (at most ``batch_size``)."""
+    """The padded batch sizes of a point's calls, each at most ``batch_size``: one Markov
+    step of one install's chains, the step of all ``installs``, and a level of all of them."""
     chains = max(1, int(round(spec.episodes_per_level * spec.p0)))
     cap = max(1, int(batch_size))
-    whole = min(installs * chains, cap)
-    if whole >= chains:
-        whole -= whole % chains  # whole Markov steps of several installs a batch
-    return tuple(sorted({min(chains, cap), min(spec.episodes_per_level, cap), max(whole, 1)}))
+
+    def whole(rows: int) -> int:  # a multiple of the chains where it fits: whole Markov steps a batch
+        n = min(installs * rows, cap)
+        return n - n % chains if n >= chains else n
+
+    return tuple(sorted({min(chains, cap), whole(chains), whole(spec.episodes_per_level)}))
 
 
 def _method(spec: RareEvent, g, d: int, rng_seed: int):
@@ -225,7 +229,7 @@ def result_row(result, install: int, point: int, episodes: int) -> dict:
     return {"install": install, "point": point, "p_fail": p, "ci_low": float(result.ci_low),
             "ci_high": float(result.ci_high), "cov": cov, "episodes": int(episodes), "method": result.method,
             "reached": bool(result.reached), "levels": len(result.levels),
-            "brute_force_episodes": brute}
+            "brute_force_episodes": brute, "reliable": bool(result.reliable), "notes": " ".join(result.notes)}
 
 
 def unit_path(out: Path, point: int, install: int) -> Path:
@@ -406,7 +410,7 @@ def write_rare_outputs(out: Path, units) -> list[str]:
         rec = load_unit(out, point, install)
         if rec is None:
             continue
-        rows.append(rec["row"])
+        rows.append({"reliable": True, "notes": "", **rec["row"]})  # units saved before the flag: no warning
         drivers += rec["drivers"]
         for lv in rec["levels"]:
             levels.append(lv)
@@ -414,7 +418,8 @@ def write_rare_outputs(out: Path, units) -> list[str]:
         if len(f):
             fails.append(f)
     table = pd.DataFrame(rows, columns=["install", "point", "p_fail", "ci_low", "ci_high", "cov", "episodes",
-                                        "method", "reached", "levels", "brute_force_episodes"])
+                                        "method", "reached", "levels", "brute_force_episodes", "reliable",
+                                        "notes"])
     paths = [out / "failure_probability.csv", out / "rare_levels.csv", out / "rare_levels.parquet",
              out / "rare_drivers.csv", out / "rare_failures.parquet"]
     table.to_csv(paths[0], index=False)
@@ -438,24 +443,40 @@ def plot_rare(out: Path, table: pd.DataFrame, long: pd.DataFrame) -> list[Path]:
 
     paths = []
     if len(table):
-        fig, ax = plt.subplots(figsize=(max(5.0, 0.25 * len(table) + 2), 3.6))
-        x = np.arange(len(table))
+        n = len(table)
+        fig, ax = plt.subplots(figsize=(min(MAX_FIGURE_WIDTH_IN, max(5.0, 0.25 * n + 2)), 3.6))
+        x = np.arange(n)
         p = table["p_fail"].to_numpy(float)
         lo, hi = table["ci_low"].to_numpy(float), table["ci_high"].to_numpy(float)
-        floor = max(1e-12, 0.1 * np.nanmin(np.where(p > 0, lo, np.nan))) if (p > 0).any() else 1e-12
-        pp = np.maximum(p, floor)
-        ax.errorbar(x, pp, yerr=[pp - np.maximum(lo, floor), np.maximum(hi, floor) - pp], fmt="o", ms=4,
-                    capsize=2, color="C0")
         bound = ~table["reached"].to_numpy(bool)
-        ax.scatter(x[bound], pp[bound], marker="v", color="C3", zorder=3, label="upper bound (level not reached)")
+        est = ~bound & (p > 0)
+        # The axis starts a decade below the lowest estimate's interval: an upper bound
+        # (ci_low = 0) is a marker at its value with a short arrow down, not a bar to the floor.
+        lowest = np.nanmin(np.where(est, lo, np.where(p > 0, p, np.nan))) if (p > 0).any() else 1e-12
+        floor = max(1e-12, 0.1 * lowest)
+        pp = np.maximum(p, floor)
+        ms = 4 if n <= 40 else 3
+        ax.errorbar(x[est], pp[est], yerr=[pp[est] - np.maximum(lo[est], floor), np.maximum(hi[est], floor) - pp[est]],
+                    fmt="o", ms=ms, capsize=2, color="C0", label="estimate, 95 % interval")
+        if bound.any():
+            ax.errorbar(x[bound], pp[bound], yerr=[pp[bound] * 0.6, np.zeros(bound.sum())], uplims=False,
+                        lolims=True, fmt="none", ecolor="C3", capsize=0, lw=0.8)
+            ax.scatter(x[bound], pp[bound], marker="v", s=4 * ms * ms, color="C3", zorder=3,
+                       label="upper bound (failure level not reached)")
+        shaky = ~table["reliable"].fillna(True).to_numpy(bool)
+        if shaky.any():
+            ax.scatter(x[shaky], pp[shaky], marker="x", s=60, color="0.3", zorder=4,
+                       label="not reliable (degenerate weights)")
+        ax.set_ylim(bottom=floor)
         ax.set_yscale("log")
-        ax.set_xticks(x, [f"{i}" if len(set(table['point'])) == 1 else f"{i}/p{q}"
-                          for i, q in zip(table["install"], table["point"])], rotation=90, fontsize=7)
+        labels = [f"{i}" if len(set(table['point'])) == 1 else f"{i}/p{q}"
+                  for i, q in zip(table["install"], table["point"])]
+        step = 1 if n <= 60 else 2  # every other label where a hundred would overlap
+        ax.set_xticks(x[::step], labels[::step], rotation=90, fontsize=7 if n <= 60 else 6)
         ax.set_xlabel("install")
         ax.set_ylabel("P(failure) per episode")
         ax.grid(True, which="both", alpha=0.3)
-        if bound.any():
-            ax.legend(fontsize=7)
+        ax.legend(fontsize=7)
         ax.set_title(f"Failure probability per install ({table['method'].iloc[0]}, 95 % intervals)", fontsize=9)
         fig.tight_layout()
         paths.append(out / "failure_probability.png")
@@ -496,11 +517,17 @@ def rare_report(results_dir: str | os.PathLike, out_dir: str | os.PathLike | Non
     table = pd.read_csv(root / "failure_probability.csv")
     drivers = pd.read_csv(root / "rare_drivers.csv") if (root / "rare_drivers.csv").stat().st_size > 1 else None
     shown = table.assign(**{c: table[c].map(lambda v: f"{v:.3g}") for c in ("p_fail", "ci_low", "ci_high", "cov")})
+    notes = shown.pop("notes").astype(object).where(lambda v: v.notna(), "") if "notes" in shown \
+        else pd.Series("", index=shown.index)
     lines = [f"# Failure probability: {root.name}", "",
              "P(limit_state < 0) per episode, estimated by rare-event sampling (`asal_batch.study.rare`); "
              "`brute_force_episodes` is what plain Monte Carlo would need for the same CoV; "
-             "`reached = False` marks an upper bound (the failure level was not reached in `max_levels`).", "",
+             "`reached = False` marks an upper bound (the failure level was not reached in `max_levels`); "
+             "`reliable = False` an estimate the method itself distrusts (`notes` says why).", "",
              markdown_table(shown), ""]
+    said = [(r.install, r.point, n) for r, n in zip(table.itertuples(), notes) if n]
+    if said:
+        lines += ["Notes of the methods:", ""] + [f"* install {i}, point {p}: {n}" for i, p, n in said] + [""]
     for fig in ("failure_probability.png", "rare_levels.png"):
         if (root / fig).exists():
             lines += [f"![{fig}](../{fig})" if out.parent == root else f"![{fig}]({(root / fig).resolve()})", ""]
