@@ -69,12 +69,19 @@ def test_tracking_approach_saves_robot_time(run):
     assert tracking.success.mean() >= 0.95
 
 
-def test_study_points_share_one_compile(run):
+def test_study_points_share_one_compile(run, runner):
     """Configurations are traced: new study points of an already compiled batch
     shape add no compilation (a static configuration would add one per point)."""
-    from asal_batch.runner import batch_functions
+    import numpy as np
+
+    from asal_batch.episode import EpisodeConfig
+    from asal_batch.runner import RETRY_BATCH, batch_functions
 
     run()
+    # An operator retry runs at its own small shape (runner.RETRY_BATCH): compile it
+    # first, so that a point whose episodes happen to be retried adds nothing either.
+    eps = np.arange(RETRY_BATCH, dtype=np.int32)
+    runner.run_batch(EpisodeConfig(), eps % 102, eps, seed=0)
     fns = batch_functions()
     names = ("sample", "approach", "grasp_mjx")
     before = {n: fns[n]._cache_size() for n in names}
