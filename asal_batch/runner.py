@@ -34,6 +34,7 @@ from asal_batch.guidance import procedure as P
 from asal_batch.limit_state import limit_state_columns
 from asal_batch.plants import batch_model as bm
 from asal_batch.plants import grasp as G
+from asal_batch.plants import native as NV
 from asal_batch.sensing import NoiseModelParams
 
 IN = C.INCH
@@ -390,7 +391,7 @@ class Runner:
             if backend == "mjx":
                 g = fns["grasp_mjx"](self.table, knobs, p, a, jf)
             else:
-                g = G.run_grasp_native(knobs, self.table, p, a, f, geometry=cfg.capture_geometry())
+                g = NV.run_grasp_native(knobs, self.table, p, a, f, geometry=cfg.capture_geometry())
             return outcome_frame(self.table_np, p, a, g, seed, point).iloc[:n].reset_index(drop=True)
 
         df = attempt(params).iloc[:n_episodes].copy()

@@ -24,11 +24,10 @@ PHASES = ("sample", "approach", "fields", "grasp", "outcome")
 
 def _phases(runner, cfg, start: int, n: int, backend: str) -> dict:
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     from asal_batch.plants import batch_model as bm
-    from asal_batch.plants import grasp as G
+    from asal_batch.plants import native as NV
     from asal_batch.runner import NOISE_SENSOR, batch_functions, outcome_frame, to_devices
 
     fns, knobs = batch_functions(), cfg.knobs()
@@ -52,7 +51,7 @@ def _phases(runner, cfg, start: int, n: int, backend: str) -> dict:
     if backend == "mjx":
         g = lap("grasp", fns["grasp_mjx"](runner.table, knobs, params, ap, jf))
     else:
-        g = lap("grasp", G.run_grasp_native(knobs, runner.table, params, ap, fields,
+        g = lap("grasp", NV.run_grasp_native(knobs, runner.table, params, ap, fields,
                                             geometry=cfg.capture_geometry()))
     lap("outcome", outcome_frame(runner.table_np, params, ap, g, 0, 0))
     out["slots"] = _slot_use(runner, installs, np.asarray(g.slot))

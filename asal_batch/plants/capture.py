@@ -37,6 +37,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
+import threading
 
 import mujoco
 import numpy as np
@@ -291,7 +292,8 @@ def _result(out: dict) -> CaptureResult:
     return CaptureResult(**{k: np.asarray(v) for k, v in out.items()})
 
 
-def close_fingers(offsets_in, g: CaptureGeometry = CaptureGeometry(), backend: str = "mujoco") -> CaptureResult:
+def close_fingers(offsets_in, g: CaptureGeometry = CaptureGeometry(), backend: str = "mujoco",
+                  from_first_contact: bool = False, executor=None) -> CaptureResult:
     """Approach and close on receptacles offset from the nominal grasp.
 
     Args:
@@ -300,6 +302,15 @@ def close_fingers(offsets_in, g: CaptureGeometry = CaptureGeometry(), backend: s
         g: Geometry, contact and drive.
         backend: ``"mujoco"`` (the C engine, ``mujoco.rollout`` on host threads)
             or ``"mjx"`` (one jitted, vmapped rollout).
+        from_first_contact: C engine only: start each rollout where its first
+            contact becomes possible, from the contact-free trajectory that every
+            offset shares until then (:func:`free_prefix_steps`). The same
+            physics in fewer steps: the capture decisions are the full rollout's,
+            the final state equal to rounding.
+        executor: With ``from_first_contact``: a thread-based
+            ``concurrent.futures.Executor`` whose threads run the rollouts, each
+            on its own thread, instead of a rollout thread pool per call (the
+            batch is cut into pieces for the cores this process may use).
 
     Returns:
         The :class:`CaptureResult` of each offset (SI units).
@@ -311,32 +322,176 @@ def close_fingers(offsets_in, g: CaptureGeometry = CaptureGeometry(), backend: s
     if offsets.ndim != 2 or offsets.shape[1] != 3:
         raise ValueError(f"offsets must be (B, 3) inches, got shape {np.shape(offsets_in)}")
     if backend == "mujoco":
-        return _result(_close_native(offsets * IN, g))
+        return _result(_close_native(offsets * IN, g, from_first_contact, executor))
     if backend == "mjx":
         return _result(_close_mjx(offsets * IN, g))
     raise ValueError(f"backend {backend!r}: expected mjx or mujoco")
 
 
-def _close_native(offsets_m: np.ndarray, g: CaptureGeometry) -> dict:
-    """The C engine: every offset's open-loop rollout on host threads."""
+def _close_native(offsets_m: np.ndarray, g: CaptureGeometry, from_first_contact: bool = False,
+                  executor=None) -> dict:
+    """The C engine: every offset's open-loop rollout on host threads (from its first
+    possible contact with ``from_first_contact``, see :func:`free_prefix_steps`; on the
+    threads of ``executor`` if given)."""
     from mujoco import rollout  # part of mujoco; imported here as only this backend uses it
 
     m = capture_model(g)
     ctrl, qpos0 = _schedule(offsets_m, g)
     B = offsets_m.shape[0]
-    d = mujoco.MjData(m)
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-    state0 = np.zeros((B, mujoco.mj_stateSize(m, spec)))
-    for i in range(B):
-        mujoco.mj_resetData(m, d)
-        d.qpos[:] = qpos0[i]
-        mujoco.mj_getState(m, d, state0[i], spec)
     nthread = max(1, min(B, _cpu_count()))
-    datas = [mujoco.MjData(m) for _ in range(nthread)]
-    state, _ = rollout.rollout(m, datas, state0, ctrl)
-    # Full-physics state: time, then qpos (nq), qvel, ...
-    qpos = state[:, -1, 1:1 + m.nq]
+    datas = [mujoco.MjData(m) for _ in range(nthread)] if executor is None else None
+    if not from_first_contact:
+        d = mujoco.MjData(m)
+        state0 = np.zeros((B, mujoco.mj_stateSize(m, spec)))
+        for i in range(B):
+            mujoco.mj_resetData(m, d)
+            d.qpos[:] = qpos0[i]
+            mujoco.mj_getState(m, d, state0[i], spec)
+        state, _ = rollout.rollout(m, datas, state0, ctrl)
+        # Full-physics state: time, then qpos (nq), qvel, ...
+        return captured_from(state[:, -1, 1:1 + m.nq], g)
+    free = _free_trajectory(g)
+    # At least the last step runs (a rollout of no steps reports no state).
+    start = np.minimum(free_prefix_steps(offsets_m, g), NSTEP - 1)
+    # Rollouts that start within FREE_PREFIX_BUCKET steps of each other run as one batch
+    # from the earliest of their starts (a rollout has one step count).
+    start = (start // FREE_PREFIX_BUCKET) * FREE_PREFIX_BUCKET
+    qpos = np.zeros((B, m.nq))
+
+    def run(sel, s, ro, datas):
+        state0 = np.repeat(free["state"][s][None], len(sel), axis=0)
+        # Until then the only difference between offsets is where the mount is.
+        state0[:, 1 + Q_MOUNT.start:1 + Q_MOUNT.stop] += offsets_m[sel]
+        warm = np.repeat(free["warmstart"][s][None], len(sel), axis=0)
+        state, _ = ro.rollout(m, datas, state0, ctrl[sel, s:], initial_warmstart=warm)
+        qpos[sel] = state[:, -1, 1:1 + m.nq]
+
+    groups = [(np.flatnonzero(start == s), s) for s in np.unique(start)]
+    if executor is None:
+        for sel, s in groups:
+            n = max(1, min(len(sel), nthread))
+            with rollout.Rollout(nthread=n if n > 1 else 0) as ro:
+                run(sel, s, ro, datas[:n])
+    else:
+        # Each task on its executor thread (MuJoCo releases the GIL while it steps):
+        # the groups and their pieces balance across the threads without a barrier each.
+        piece = max(1, -(-B // (CLOSE_TASKS_PER_THREAD * nthread)))
+
+        def task(sel, s):
+            with rollout.Rollout(nthread=0) as ro:
+                run(sel, s, ro, [_thread_data(m)])
+
+        futures = [executor.submit(task, sel[i:i + piece], s) for sel, s in groups for i in range(0, len(sel), piece)]
+        for f in futures:
+            f.result()
     return captured_from(qpos, g)
+
+
+_THREAD_DATA = threading.local()
+
+
+def _thread_data(m: mujoco.MjModel) -> mujoco.MjData:
+    """An ``MjData`` of ``m`` for this thread, kept for its next close (a rollout
+    overwrites every input of it)."""
+    cache = getattr(_THREAD_DATA, "by_model", None)
+    if cache is None:
+        cache = _THREAD_DATA.by_model = {}
+    d = cache.get(id(m))
+    if d is None or d.model is not m:
+        d = cache[id(m)] = mujoco.MjData(m)
+    return d
+
+
+#: Pieces per executor thread that a batch of closes is cut into (at most; every
+#: start group is at least one). choice: 4, so that a thread whose core is free
+#: takes over from one whose core is busy with other work.
+CLOSE_TASKS_PER_THREAD = 4
+
+
+#: Growth [m] of every geom's bounding box in the contact-free test of
+#: :func:`free_prefix_steps`. choice: 0.1 mm, twelve orders of magnitude above the
+#: rounding of the shifted shared trajectory (1e-16 m), so the test stays
+#: conservative; the closing fingers cover it in under a step (0.24 mm a step).
+FREE_PREFIX_MARGIN = 1e-4
+#: Starts of the shortened rollouts are rounded down to a multiple of this many
+#: steps, so that the offsets of one close batch run as a few rollout calls.
+#: choice: 5 steps (1 % of a close); the paper's closes start within 35 steps of
+#: each other, so a batch is under ten calls.
+FREE_PREFIX_BUCKET = 5
+
+
+@functools.lru_cache(maxsize=8)
+def _free_trajectory(g: CaptureGeometry) -> dict:
+    """The close of a receptacle at the nominal grasp with contacts switched off.
+
+    Before the first contact the mount, the receptacle on its springs and the
+    fingers move the same for every offset: the mount servo and the springs are
+    linear and act on differences of positions, and the slide joints keep every
+    body's orientation, so an offset only shifts the mount. Per step ``t`` of the
+    schedule: ``state`` (full physics) and ``warmstart`` before the step, and the
+    world bounding box (``centre``, ``half``) of every geom at the kinematics the
+    step's collision pass would see.
+    """
+    m = capture_model(g).__copy__()
+    m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+    ctrl, qpos0 = _schedule(np.zeros((1, 3)), g)
+    d = mujoco.MjData(m)
+    d.qpos[:] = qpos0[0]
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state = np.zeros((NSTEP, mujoco.mj_stateSize(m, spec)))
+    warm = np.zeros((NSTEP, m.nv))
+    centre = np.zeros((NSTEP, m.ngeom, 3))
+    half = np.zeros((NSTEP, m.ngeom, 3))
+    box_c, box_h = m.geom_aabb[:, :3], m.geom_aabb[:, 3:]
+    for t in range(NSTEP):
+        mujoco.mj_getState(m, d, state[t], spec)
+        warm[t] = d.qacc_warmstart
+        d.ctrl[:] = ctrl[0, t]
+        mujoco.mj_step(m, d)  # its kinematics are those before the step's integration
+        rot = d.geom_xmat.reshape(-1, 3, 3)
+        centre[t] = d.geom_xpos + np.einsum("gij,gj->gi", rot, box_c)
+        half[t] = np.einsum("gij,gj->gi", np.abs(rot), box_h)
+    return {"state": state, "warmstart": warm, "centre": centre, "half": half}
+
+
+def free_prefix_steps(offsets_m: np.ndarray, g: CaptureGeometry = CaptureGeometry()) -> np.ndarray:
+    """Steps of the close that cannot touch anything, per offset (B,) [0, NSTEP].
+
+    Conservative: a contact pair can only touch where the world bounding boxes of
+    its two geoms, each grown by ``FREE_PREFIX_MARGIN`` and the pair's margin,
+    overlap on the shared contact-free trajectory shifted by the offset
+    (:func:`_free_trajectory`); the result is the first step at which any pair's
+    boxes overlap. Every earlier step is contact-free, so the rollout may start
+    there from the shared trajectory's state.
+
+    Args:
+        offsets_m: (B, 3) receptacle offsets from the nominal grasp, tool frame [m].
+        g: Geometry, contact and drive.
+    """
+    m = capture_model(g)
+    free = _free_trajectory(g)
+    rec = m.body("rec").id
+    g1, g2 = m.pair_geom1, m.pair_geom2
+    # Sign of the offset in (geom1 - geom2): the receptacle's geoms move with the mount.
+    sign = (m.geom_bodyid[g2] == rec).astype(float) - (m.geom_bodyid[g1] == rec).astype(float)
+    gap = free["centre"][:, g1] - free["centre"][:, g2]  # (T, P, 3)
+    reach = free["half"][:, g1] + free["half"][:, g2] + (2 * FREE_PREFIX_MARGIN + m.pair_margin)[None, :, None]
+    off = np.asarray(offsets_m, float)
+    first = np.full(len(off), NSTEP)
+    if len(off) == 0:
+        return first
+    # Steps at which a pair's boxes can overlap for some offset inside the batch's own
+    # bounding box; only those are tested offset by offset.
+    lo = np.minimum(sign[:, None] * off.min(0), sign[:, None] * off.max(0))  # (P, 3)
+    hi = np.maximum(sign[:, None] * off.min(0), sign[:, None] * off.max(0))
+    candidate = np.all((gap - reach <= hi[None]) & (gap + reach >= lo[None]), axis=-1)  # (T, P)
+    for p in np.flatnonzero(candidate.any(axis=0)):
+        steps = np.flatnonzero(candidate[:, p])
+        touch = np.all(np.abs(gap[None, steps, p] - sign[p] * off[:, None]) <= reach[None, steps, p], axis=-1)
+        hit = touch.any(axis=1)
+        first[hit] = np.minimum(first[hit], steps[np.argmax(touch[hit], axis=1)])
+    return first
 
 
 def _cpu_count() -> int:

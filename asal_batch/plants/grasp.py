@@ -1,21 +1,19 @@
-"""The grasp-phase plants: MJX (batched, jitted) and the C engine (parity reference).
+"""The grasp-phase MJX plant (batched, jitted) and the helpers both plants share.
 
-Both step the model of :mod:`asal_batch.plants.batch_model` and drive the same
-controller functions of :mod:`asal_batch.guidance.procedure`; they differ only
-in who integrates the physics.
+Both plants, this one and the C engine's (:mod:`asal_batch.plants.native`, the
+parity reference), step the model of :mod:`asal_batch.plants.batch_model` and
+drive the same controller functions of :mod:`asal_batch.guidance.procedure`;
+they differ only in who integrates the physics.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import mujoco
-import numpy as np
 
 from asal_batch.guidance import procedure as P
 from asal_batch.plants import batch_model as bm
 from asal_batch.plants import capture_table as T
-from asal_batch.plants.capture import CaptureGeometry, close_fingers
 
 #: Capture margin given to a close the C engine's physics missed but the table puts
 #: inside the zone (a boundary case): just below zero, so the limit state says "failed".
@@ -164,160 +162,3 @@ def run_grasp_mjx(cfg, table, params, ap, fields, return_trace: bool = False):
         return (gs, trace) if return_trace else gs
 
     return jax.vmap(one, in_axes=(in_axes, 0, 0, 0))(mxb, params, ap, fields["qpos0"])
-
-
-# The native plant's controller steps, jitted once at module level (configuration,
-# table and slot index are traced), so repeated native runs do not recompile.
-@jax.jit
-def _native_start(cfg, table, params, ap):
-    def one(p, a):
-        row = jax.tree.map(lambda x: x[p.install], table)
-        r_e = a.r_base @ P.pitch_up(P.aim(a.range_m))
-        p0, r0 = P.robot_true_pose(p, a.p_cmd, r_e, jax.random.fold_in(p.key, 21), 0.0)
-        return P.grasp_plan(cfg, row, a), P.grasp_init(a), p0, r0
-    return jax.vmap(one)(params, ap)
-
-
-@jax.jit
-def _native_command(cfg, table, params, plan, gs, k):
-    def one(p, pl, g):
-        row = jax.tree.map(lambda x: x[p.install], table)
-        key = jax.random.split(jax.random.fold_in(p.key, 23), P.GRASP_SLOTS)[k]
-        return _slot_controller(cfg, p, row, pl, g, key)
-    return jax.vmap(one)(params, plan, gs)
-
-
-@jax.jit
-def _native_targets(p_prev, r_prev, p_true, r_true):
-    return jax.vmap(wrist_targets)(p_prev, r_prev, p_true, r_true)
-
-
-def _native_sense(cfg, table, p, pl, g, o, pt, rt, pp, k):
-    """One episode's plant report, its closes and the table's margin at them."""
-    row = jax.tree.map(lambda x: x[p.install], table)
-    key = jax.random.split(jax.random.fold_in(p.key, 23), P.GRASP_SLOTS)[k]
-    sense = sense_from(o["xmat_ee"], o["site_xpos"], o["xmat_rec"], o["sensordata"], row, p, pt, rt)
-    sense["move_time"] = jnp.linalg.norm(pt - pp) / cfg.speed
-    req = P.close_request(cfg, p, pl, row, g, sense, key)
-    return row, key, sense, req, T.capture_margin(cfg.capture_radius, req.rel_eff)
-
-
-@jax.jit
-def _native_request(cfg, table, params, plan, gs, obs, p_true, r_true, p_prev, k):
-    """The finger pairs that close after this move and the offsets they close at."""
-    def one(p, pl, g, o, pt, rt, pp):
-        _, _, _, req, _ = _native_sense(cfg, table, p, pl, g, o, pt, rt, pp, k)
-        return req.closing & ~(req.absent & ~req.assist_ok), req.rel_eff
-    return jax.vmap(one)(params, plan, gs, obs, p_true, r_true, p_prev)
-
-
-@jax.jit
-def _native_decide(cfg, table, params, plan, gs, obs, p_true, r_true, p_prev, k):
-    def one(p, pl, g, o, pt, rt, pp):
-        row, key, sense, _, margin = _native_sense(cfg, table, p, pl, g, o, pt, rt, pp, k)
-        # The physics decided the capture (``o["seated"]``); the table gives its distance to
-        # the boundary, signed by the physics so that the limit state agrees with the outcome.
-        seated = o["seated"]
-        sense["seated"] = seated
-        sense["capture_margin"] = jnp.where(seated, jnp.abs(margin), -jnp.maximum(jnp.abs(margin), MIN_MISS_MARGIN))
-        g2, capture = P.grasp_after_move(cfg, p, pl, row, g, sense, key)
-        g2 = jax.tree.map(lambda new, old: jnp.where(g.done, old, new), g2, g)
-        return g2, capture & ~g.done
-    return jax.vmap(one)(params, plan, gs, obs, p_true, r_true, p_prev)
-
-
-def _native_models(fields, B: int):
-    """One compiled template ``MjModel`` with its episode's fields, and its ``MjData``
-    at the spring rest positions, per episode."""
-
-    models, datas = [], []
-    for i in range(B):
-        m = bm.compile_template()
-        for k in bm.MODEL_FIELDS:
-            getattr(m, k)[:] = np.asarray(fields[k][i])
-        d = mujoco.MjData(m)
-        d.qpos[:] = np.asarray(fields["qpos0"][i])
-        mujoco.mj_forward(m, d)
-        models.append(m)
-        datas.append(d)
-    return models, datas
-
-
-def _native_move(models, datas, active, ps, qs) -> dict:
-    """Step every episode's physics through one robot move in the C engine.
-
-    Returns:
-        What the plant reports after the move, batched: the end-effector and
-        receptacle orientations, the site positions and the force-torque reading
-        averaged over the settling substeps.
-    """
-
-    B = len(models)
-    obs = {"xmat_ee": np.zeros((B, 3, 3)), "site_xpos": np.zeros((B, 5, 3)),
-           "xmat_rec": np.zeros((B, 2, 3, 3)), "sensordata": np.zeros((B, 6))}
-    for i in range(B):
-        m, d = models[i], datas[i]
-        d.eq_active[:] = active[i]
-        acc = np.zeros(m.nsensordata)
-        for j in range(bm.SUBSTEPS):
-            d.qpos[0:3] = ps[i, j]
-            d.qpos[3:7] = qs[i, j]
-            d.qvel[0:6] = 0.0
-            mujoco.mj_step(m, d)
-            if j >= N_MOVE:
-                acc += d.sensordata
-        obs["xmat_ee"][i] = d.xmat[2].reshape(3, 3)
-        obs["site_xpos"][i] = d.site_xpos
-        obs["xmat_rec"][i] = d.xmat[3:5].reshape(2, 3, 3)
-        obs["sensordata"][i] = acc / (bm.SUBSTEPS - N_MOVE)
-    return obs
-
-
-def _close_native(closes, rel_eff, geometry: CaptureGeometry) -> np.ndarray:
-    """Close every closing finger pair of the batch with the C engine's contact model.
-
-    Args:
-        closes: (B, 2) bool, the pairs that close now.
-        rel_eff: (B, 2, 3) the offsets they close at, tool frame [m].
-        geometry: Finger and receptacle geometry.
-
-    Returns:
-        (B, 2) bool: seated (False where no pair closes).
-    """
-    closes = np.asarray(closes)
-    seated = np.zeros(closes.shape, bool)
-    if closes.any():
-        offsets = np.asarray(rel_eff)[closes] / bm.C.INCH
-        seated[closes] = close_fingers(offsets, geometry, "mujoco").captured
-    return seated
-
-
-def run_grasp_native(cfg, table, params, ap, fields, geometry: CaptureGeometry | None = None, trace=None):
-    """The same grasp sequences with the MuJoCo C engine (one ``MjData`` per episode).
-
-    The controller and sensing functions are the same jitted JAX code as the MJX
-    plant's, batched over episodes; the physics substeps run in C, and so does
-    every finger close: the contact model of :mod:`asal_batch.plants.capture` at
-    the offset each pair closes at (the reference the MJX plant's table is
-    measured with).
-
-    Args:
-        geometry: The finger pair and receptacle (default: the paper's).
-    """
-    geometry = geometry or CaptureGeometry()
-    B = int(np.asarray(params.install).shape[0])
-    models, datas = _native_models(fields, B)
-    plan, gs, p_prev, r_prev = _native_start(cfg, table, params, ap)
-    active = np.zeros((B, 2), bool)
-    for k in range(P.GRASP_SLOTS):
-        _, _, p_true, r_true = _native_command(cfg, table, params, plan, gs, k)
-        ps, qs = (np.asarray(x) for x in _native_targets(p_prev, r_prev, p_true, r_true))
-        obs = _native_move(models, datas, active, ps, qs)
-        closes, rel_eff = _native_request(cfg, table, params, plan, gs, obs, p_true, r_true, p_prev, k)
-        obs["seated"] = _close_native(closes, rel_eff, geometry)
-        gs, capture = _native_decide(cfg, table, params, plan, gs, obs, p_true, r_true, p_prev, k)
-        if trace is not None:
-            trace.append({"obs": obs, "gs": jax.tree.map(np.asarray, gs), "p_true": np.asarray(p_true)})
-        active = active | np.asarray(capture)
-        p_prev, r_prev = p_true, r_true
-    return gs
