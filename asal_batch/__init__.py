@@ -11,6 +11,9 @@ if _sys.platform.startswith("linux") and not _os.environ.get("DISPLAY"):
 
 #: The XLA flag that splits the CPU into this many JAX devices.
 HOST_DEVICE_FLAG = "--xla_force_host_platform_device_count"
+#: Environment variable that asks for several CPU host devices: a number, or "all"
+#: (one per core this process may use).
+HOST_DEVICES_ENV = "ASAL_BATCH_HOST_DEVICES"
 
 
 def host_device_count() -> int:
@@ -22,22 +25,33 @@ def host_device_count() -> int:
 
 
 def _set_host_devices() -> None:
-    """One XLA CPU device per core this process may use, so that a batch is split across them.
+    """Split the CPU into several XLA host devices when ``ASAL_BATCH_HOST_DEVICES`` asks for it.
 
-    One XLA CPU device keeps about 1.5 of 2 cores busy on the batch functions; two host
-    devices, each running half of the batch (:func:`asal_batch.runner.batch_mesh`), keep
-    both busy. XLA reads ``XLA_FLAGS`` when JAX first starts its CPU backend, so this
-    runs on import of the package, before any JAX computation. Left alone: an
-    ``XLA_FLAGS`` (or ``JAX_NUM_CPU_DEVICES``) the user set, and a process whose JAX
-    backend already started. Only the CPU platform reads the flag: on a GPU the
-    batch is split across the GPUs.
+    Every batch function is split across all local devices
+    (:func:`asal_batch.runner.batch_mesh`): on a GPU machine, its GPUs; on a CPU,
+    the host devices XLA is told to make. Two host devices on two cores ran a
+    1024-episode MJX batch 1.22x faster than one (``docs/performance.md``), but
+    with jax/jaxlib 0.9.2 a long process with two host devices crashed (SIGSEGV,
+    then SIGABRT, in two full test-suite runs, both inside JAX's persistent-cache
+    write of a compiled executable), which one device never did. So one CPU
+    device stays the default, and ``ASAL_BATCH_HOST_DEVICES=2`` (or ``all``) opts
+    in. XLA reads ``XLA_FLAGS`` when JAX starts its CPU backend, so this runs on
+    import of the package; an ``XLA_FLAGS`` the user set, or a backend already
+    started, is left alone.
     """
-    if _os.environ.get("XLA_FLAGS") or _os.environ.get("JAX_NUM_CPU_DEVICES"):
+    want = _os.environ.get(HOST_DEVICES_ENV, "").strip().lower()
+    if not want or _os.environ.get("XLA_FLAGS") or _os.environ.get("JAX_NUM_CPU_DEVICES"):
         return
     jax_bridge = _sys.modules.get("jax._src.xla_bridge")
     if jax_bridge is not None and getattr(jax_bridge, "_backends", None):
         return  # too late: the devices are fixed for this process
-    _os.environ["XLA_FLAGS"] = f"{HOST_DEVICE_FLAG}={host_device_count()}"
+    if want == "all":
+        n = host_device_count()
+    elif want.isdigit() and int(want) >= 1:
+        n = int(want)
+    else:
+        raise ValueError(f"{HOST_DEVICES_ENV}={want!r}: give a number of CPU host devices (>= 1) or 'all'")
+    _os.environ["XLA_FLAGS"] = f"{HOST_DEVICE_FLAG}={n}"
 
 
 _set_host_devices()

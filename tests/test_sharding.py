@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from asal_batch import HOST_DEVICE_FLAG, host_device_count
+from asal_batch import HOST_DEVICE_FLAG, HOST_DEVICES_ENV, host_device_count
 from asal_batch.episode import EpisodeConfig
 from asal_batch.runner import RETRY_BATCH, device_batch, device_count, retry_shape
 
@@ -57,6 +57,7 @@ def _child_env(devices: int | None) -> dict:
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
     env.pop("JAX_NUM_CPU_DEVICES", None)
+    env.pop(HOST_DEVICES_ENV, None)
     if devices is not None:
         env["XLA_FLAGS"] = f"{HOST_DEVICE_FLAG}={devices}"
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
@@ -105,13 +106,24 @@ def _devices_seen(env: dict) -> tuple[int, str]:
     return int(n), flags
 
 
-def test_package_asks_for_one_host_device_per_core_unless_the_user_set_xla_flags():
+def test_host_devices_are_opt_in_and_the_users_xla_flags_win():
+    """One CPU device by default (two crashed JAX's cache writes with jaxlib 0.9.2);
+    ASAL_BATCH_HOST_DEVICES=all gives one per core, a number that many; a user's
+    XLA_FLAGS is kept; a bad value is named."""
     env = _child_env(None)
     env["JAX_PLATFORMS"] = "cpu"
-    n, flags = _devices_seen(env)
-    assert n == host_device_count() and flags == f"{HOST_DEVICE_FLAG}={host_device_count()}"
+    env.pop(HOST_DEVICES_ENV, None)
+    assert _devices_seen(env) == (1, "")
+    env[HOST_DEVICES_ENV] = "all"
+    assert _devices_seen(env) == (host_device_count(), f"{HOST_DEVICE_FLAG}={host_device_count()}")
+    env[HOST_DEVICES_ENV] = "2"
+    assert _devices_seen(env) == (2, f"{HOST_DEVICE_FLAG}=2")
     env["XLA_FLAGS"] = f"{HOST_DEVICE_FLAG}=3"
     assert _devices_seen(env) == (3, f"{HOST_DEVICE_FLAG}=3")
+    env.pop("XLA_FLAGS")
+    env[HOST_DEVICES_ENV] = "many"
+    bad = subprocess.run([sys.executable, "-c", "import asal_batch"], env=env, capture_output=True, text=True)
+    assert bad.returncode != 0 and HOST_DEVICES_ENV in bad.stderr
 
 
 @pytest.mark.parametrize("n, batch, want", [
