@@ -70,7 +70,7 @@ def to_devices(tree):
     the batch axis as the batch functions take it (so that they copy nothing on entry).
     A batch the device count does not divide goes to the default device."""
     leaves = jax.tree.leaves(tree)
-    if leaves and np.shape(leaves[0])[0] % device_count() == 0:
+    if device_count() > 1 and leaves and np.shape(leaves[0])[0] % device_count() == 0:
         return jax.device_put(tree, NamedSharding(batch_mesh(), PS(BATCH_AXIS)))
     return jax.tree.map(jnp.asarray, tree)
 
@@ -104,7 +104,10 @@ class ShardedBatchFunction:
             return jax.shard_map(fn, mesh=mesh, in_specs=specs, out_specs=PS(BATCH_AXIS),
                                  check_vma=False)(*args)
 
-        self._jit = jax.jit(split)
+        # One device: the plain jit of the whole batch, no mesh. (A mesh of one device
+        # compiles an SPMD program; with jax 0.9.2, fresh-clone suite runs with the
+        # mesh crashed inside the persistent cache's executable write, three times.)
+        self._jit = jax.jit(split) if mesh.size > 1 else jax.jit(fn)
 
     def __call__(self, *args):
         """Run on a batch; see the class docstring."""
@@ -256,7 +259,8 @@ class Runner:
         self.plan = plan
         self.table_np = build_install_table(plan)
         # On every device once, rather than copied to them by every batch call.
-        self.table = jax.device_put(self.table_np, NamedSharding(batch_mesh(), PS()))
+        self.table = (jax.device_put(self.table_np, NamedSharding(batch_mesh(), PS())) if device_count() > 1
+                      else jax.tree.map(jnp.asarray, self.table_np))
         self.noise_params = noise_params or NoiseModelParams()
 
     def sample(self, cfg: EpisodeConfig, installs: np.ndarray, episodes: np.ndarray, seed: int,
