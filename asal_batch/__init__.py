@@ -17,11 +17,12 @@ HOST_DEVICES_ENV = "ASAL_BATCH_HOST_DEVICES"
 
 
 def host_device_count() -> int:
-    """CPU cores this process may run on (its affinity mask; all cores where there is none)."""
+    """CPU cores this process may run on (its affinity mask, e.g. under SLURM or taskset;
+    all cores where there is none), at least 1."""
     try:
-        return len(_os.sched_getaffinity(0))
+        return max(1, len(_os.sched_getaffinity(0)))
     except AttributeError:  # not Linux
-        return _os.cpu_count() or 1
+        return max(1, _os.cpu_count() or 1)
 
 
 def _set_host_devices() -> None:

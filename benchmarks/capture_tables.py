@@ -13,7 +13,6 @@ capture keys:
 from __future__ import annotations
 
 import glob
-import shutil
 import time
 
 #: Geometries the tests use beyond the shipped studies' points ([config] overrides).

@@ -36,13 +36,13 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import os
 import threading
 
 import mujoco
 import numpy as np
 
 from asal_batch import constants as C
+from asal_batch import host_device_count
 
 IN = C.INCH
 
@@ -495,7 +495,7 @@ def free_prefix_steps(offsets_m: np.ndarray, g: CaptureGeometry = CaptureGeometr
 
 
 def _cpu_count() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return host_device_count()
 
 
 @functools.lru_cache(maxsize=4)

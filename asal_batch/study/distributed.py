@@ -58,6 +58,7 @@ from typing import Any
 
 import numpy as np
 
+from asal_batch import host_device_count
 from asal_batch.study.config import load_study, resolve_plan
 from asal_batch.study.store import MANIFEST, study_hash, write_part_file
 from asal_batch.study.sweep import point_configs
@@ -111,11 +112,8 @@ class ClusterSpec:
 
 
 def local_cores() -> int:
-    """CPU cores this process may run on (its affinity, e.g. under SLURM or taskset)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # macOS, Windows
-        return max(1, os.cpu_count() or 1)
+    """CPU cores this process may run on (:func:`asal_batch.host_device_count`)."""
+    return host_device_count()
 
 
 def parse_cluster(text: str) -> ClusterSpec:
